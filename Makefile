@@ -1,0 +1,43 @@
+# terralearn: two set-up commands on a fresh machine with only python3 and make.
+#   make run   -> creates .venv, installs, runs the main job
+#   make test  -> creates .venv, installs with dev extras, runs ruff and the tests
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.cache/jax
+export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS ?= 0.5
+
+.PHONY: run test lint format bench clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+
+$(VENV)/.installed: pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet -e .
+	touch $@
+
+$(VENV)/.installed-dev: pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	touch $@ $(VENV)/.installed
+
+run: $(VENV)/.installed
+	$(BIN)/terralearn run --controller baseline
+
+test: $(VENV)/.installed-dev
+	$(BIN)/ruff check terralearn tests benchmarks
+	$(BIN)/ruff format --check terralearn tests benchmarks
+	$(BIN)/python -m pytest -n 2 -q
+
+lint: $(VENV)/.installed-dev
+	$(BIN)/ruff check terralearn tests benchmarks
+
+format: $(VENV)/.installed-dev
+	$(BIN)/ruff format terralearn tests benchmarks
+	$(BIN)/ruff check --fix terralearn tests benchmarks
+
+bench: $(VENV)/.installed
+	$(BIN)/python -m benchmarks.bench_sim
+
+clean:
+	rm -rf $(VENV) .cache .pytest_cache

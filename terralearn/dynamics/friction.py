@@ -1,0 +1,60 @@
+"""The friction law of Eq. 21 and its velocity-level implicit solution.
+
+Eq. 21 gives, for each contact direction, ``F = -mu (w + F_N sign(w))`` with ``w`` the
+slip velocity: a viscous part ``-mu w`` [N, mu in N s/m] and a Coulomb part
+``-mu F_N sign(w)`` [N]. ``sign`` is set-valued at ``w = 0`` (sticking: any force with
+``|F| <= mu F_N``), which makes an explicit integrator chatter.
+
+terralearn integrates it implicitly at the velocity level (Moreau time-stepping; see
+``docs/model.md``): over a step ``h`` the new generalised velocity ``u+`` solves
+
+    M (u+ - u_f) = h J^T lambda,   lambda_i = -mu_i w_i + sigma_i,
+    sigma_i in -mu_i N_i Sign(w_i),  w = J u+ - v_rim,
+
+with ``u_f = u + h M^-1 f_gravity``. The viscous part is linear and eliminated exactly;
+what remains is the box-constrained convex quadratic program
+
+    min_sigma  1/2 sigma^T W sigma + w_v^T sigma   s.t. |sigma_i| <= mu_i N_i,
+
+solved here by projected Gauss-Seidel. Its optimality conditions are exactly the
+stick/slip conditions of Eq. 21: an interior ``sigma_i`` means ``w_i = 0`` (sticking), a
+bound means slipping against the full Coulomb force.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .._types import Contacts
+
+
+def friction_force(mu: Contacts, slip: Contacts, normal: Contacts) -> Contacts:
+    """Eq. 21 evaluated at a known, non-zero slip velocity: ``-mu (w + F_N sign(w))`` [N].
+
+    At ``w = 0`` this returns 0; the stick force is found by :func:`solve_box_qp`.
+    """
+    return -mu * (slip + normal * jnp.sign(slip))
+
+
+def solve_box_qp(
+    W: Float[Array, "4 4"],
+    w_v: Contacts,
+    bound: Contacts,
+    sigma0: Contacts,
+    sweeps: int,
+) -> Contacts:
+    """Projected Gauss-Seidel for ``min 1/2 s^T W s + w_v^T s`` with ``|s_i| <= bound_i``.
+
+    ``W`` is symmetric positive semi-definite with a positive diagonal. The loop is
+    unrolled (``sweeps`` is static), which keeps the compiled step branch-free and fast.
+    """
+    # Work on Python lists of scalars: static indexing keeps every update fusable.
+    sigma = [sigma0[i] for i in range(4)]
+    rows = [[W[i, j] for j in range(4)] for i in range(4)]
+    inv_diag = [1.0 / rows[i][i] for i in range(4)]
+    for _ in range(sweeps):
+        for i in range(4):
+            residual = w_v[i] + sum(rows[i][j] * sigma[j] for j in range(4))
+            sigma[i] = jnp.clip(sigma[i] - residual * inv_diag[i], -bound[i], bound[i])
+    return jnp.stack(sigma)

@@ -1,0 +1,199 @@
+"""The closed loop (DESIGN.md): truth -> noisy pose -> estimator -> controller ->
+actuator limits -> truth, one control period ``dt`` at a time.
+
+A controller is any object with the two pure methods
+
+    init(key, observation) -> controller_state
+    step(controller_state, observation, time) -> (controller_state, action, acted)
+
+where ``acted`` is the integer id of whoever produced the action (0: baseline, 1: learned
+policy). :class:`PolicyController` wraps a stateless ``policy(params, observation)``.
+The whole loop is compiled, and jits and vmaps over seeds and scenarios; steps after
+the lap target are marked inactive and are excluded from the metrics. The loop stops one step after the lap target is reached
+(a ``jax.lax.while_loop`` over preallocated trace buffers of length ``steps``); entries
+after that stay zero with ``active = False``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from .. import sensing
+from .._types import Key
+from ..control import Observation, observe
+from ..scenario import Scenario
+from ..tracks import nearest, progress_increment
+
+
+class PolicyController(eqx.Module):
+    """A stateless ``policy(params, observation) -> action`` as a controller."""
+
+    policy: Callable = eqx.field(static=True)
+    params: eqx.Module
+    controller_id: int = eqx.field(static=True, default=0)
+
+    def init(self, key: Key, observation: Observation):
+        del key, observation
+        return ()
+
+    def step(self, state, observation: Observation, time):
+        del time
+        return state, self.policy(self.params, observation), jnp.int32(self.controller_id)
+
+
+class Trace(eqx.Module):
+    """Per-step record of a closed-loop run; the leading axis is the control step ``k``
+    at time ``t_k = k dt``. Contacts are ordered (rear b1, rear b2, front w1, front w2).
+
+    Attributes
+    ----------
+    time : ``t_k`` [s].
+    truth : true state at ``t_k``.
+    measurement : pose measurement at ``t_k`` (``[x, y, psi]``).
+    estimate : state estimate after the measurement at ``t_k``.
+    reference : track point nearest the true position [m].
+    action : applied action over ``[t_k, t_k + dt)`` after actuator limits.
+    distance : signed true distance to the track [m] (``r^{T/b}`` of Eq. 13).
+    speed_error : true ``V_d - V . b1`` [m/s].
+    acted : who produced the action (0 baseline, 1 learned policy).
+    slip_velocity : contact slip velocity at the end of the period [m/s].
+    slipping : whether each contact slipped during the period.
+    slip_fraction : fraction of the period each contact slipped.
+    travelled : along-track distance travelled at ``t_k`` [m].
+    active : ``True`` until the lap target is reached (steps counted in the metrics).
+    """
+
+    time: Float[Array, " T"]
+    truth: Float[Array, "T 6"]
+    measurement: Float[Array, "T 3"]
+    estimate: Float[Array, "T 6"]
+    reference: Float[Array, "T 2"]
+    action: Float[Array, "T 2"]
+    distance: Float[Array, " T"]
+    speed_error: Float[Array, " T"]
+    acted: Int[Array, " T"]
+    slip_velocity: Float[Array, "T 4"]
+    slipping: Bool[Array, "T 4"]
+    slip_fraction: Float[Array, "T 4"]
+    travelled: Float[Array, " T"]
+    active: Bool[Array, " T"]
+
+
+class _Carry(eqx.Module):
+    truth: Array
+    estimator: sensing.EstimatorState
+    controller: object
+    arc: Array
+    travelled: Array
+
+
+def closed_loop(
+    scenario: Scenario,
+    controller,
+    key: Key,
+    laps: int | Array,
+    steps: int,
+    observe_slope=None,
+) -> tuple[Trace, object]:
+    """Run the closed loop for ``steps`` control periods (static) from ``scenario.start``.
+
+    ``laps`` may be traced. ``observe_slope`` [rad] is the slope controllers are told
+    (default: the true base slope). Returns the :class:`Trace` and the final controller
+    state. Jit and vmap over ``key`` and over the scenario's leaves.
+    """
+    physics = scenario.physics
+    track = scenario.track
+    dt = jnp.asarray(scenario.dt, float)
+    slope = scenario.terrain.slope if observe_slope is None else observe_slope
+    key_controller, key_noise = jax.random.split(key)
+    noise_keys = jax.random.split(key_noise, steps)
+
+    def make_observation(estimate):
+        return observe(
+            track,
+            estimate,
+            scenario.desired_speed,
+            scenario.look_ahead,
+            slope,
+            scenario.vehicle.cg_to_rear,
+        )
+
+    truth0 = jnp.asarray(scenario.start, float)
+    z0 = sensing.measure(noise_keys[0], scenario.noise, truth0)
+    est0 = sensing.init(scenario.estimator, z0)
+    carry0 = _Carry(
+        truth=truth0,
+        estimator=est0,
+        controller=controller.init(key_controller, make_observation(est0.mean)),
+        arc=nearest(track, truth0[:2]).arc,
+        travelled=jnp.zeros((), float),
+    )
+
+    def body(carry: _Carry, inputs):
+        index, noise_key = inputs
+        time = index * dt
+        truth = carry.truth
+        z = sensing.measure(noise_key, scenario.noise, truth)
+        est = jax.lax.cond(
+            index == 0,
+            lambda: carry.estimator,
+            lambda: sensing.update(scenario.estimator, carry.estimator, z, dt),
+        )
+        obs = make_observation(est.mean)
+        controller_state, action, acted = controller.step(carry.controller, obs, time)
+        action = scenario.vehicle.clip_action(action)
+        new_truth, contact = scenario.stepper.step(physics, truth, action, time, dt)
+
+        near = nearest(track, truth[:2])
+        psi = truth[4]
+        b1 = jnp.stack([jnp.cos(psi), jnp.sin(psi)])
+        travelled = carry.travelled + progress_increment(track, carry.arc, near.arc)
+        active = travelled < laps * track.length
+        record = Trace(
+            time=time,
+            truth=truth,
+            measurement=z,
+            estimate=est.mean,
+            reference=near.point,
+            action=action,
+            distance=near.signed_distance,
+            speed_error=scenario.desired_speed - truth[2:4] @ b1,
+            acted=acted,
+            slip_velocity=contact.slip_velocity,
+            slipping=contact.slipping,
+            slip_fraction=contact.slip_fraction,
+            travelled=travelled,
+            active=active,
+        )
+        new_carry = _Carry(
+            truth=new_truth,
+            estimator=est,
+            controller=controller_state,
+            arc=near.arc,
+            travelled=travelled,
+        )
+        return new_carry, record
+
+    # Record the first step at which the lap target is reached, then stop: a while loop
+    # writing into preallocated buffers (under vmap it runs until every rover is done).
+    template = jax.eval_shape(body, carry0, (jnp.zeros(()), noise_keys[0]))[1]
+    buffers = jax.tree.map(lambda x: jnp.zeros((steps,) + x.shape, x.dtype), template)
+
+    def cond(loop):
+        index, _, _, done = loop
+        return (index < steps) & ~done
+
+    def loop_body(loop):
+        index, carry, buffers, _ = loop
+        carry, record = body(carry, (index.astype(float), noise_keys[index]))
+        buffers = jax.tree.map(lambda b, r: b.at[index].set(r), buffers, record)
+        return index + 1, carry, buffers, ~record.active
+
+    loop0 = (jnp.zeros((), jnp.int32), carry0, buffers, jnp.zeros((), bool))
+    _, final, trace, _ = jax.lax.while_loop(cond, loop_body, loop0)
+    return trace, final.controller

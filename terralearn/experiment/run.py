@@ -1,0 +1,54 @@
+"""One run of an experiment: closed loop plus metrics, jitted; and the baseline run."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ..control import BaselineParams, baseline_policy
+from ..scenario import Scenario
+from .loop import PolicyController, Trace, closed_loop
+from .metrics import Metrics, compute_metrics
+
+
+class RunResult(eqx.Module):
+    trace: Trace
+    metrics: Metrics
+
+
+def default_steps(scenario: Scenario, laps: int, time_factor: float = 4.0) -> int:
+    """Step budget for ``laps`` laps: ``time_factor`` times the time the laps take at the
+    desired speed (the run stops counting once the laps are done)."""
+    lap_length = float(scenario.track.length)
+    nominal = laps * lap_length / float(scenario.desired_speed)
+    return int(math.ceil(time_factor * nominal / float(scenario.dt)))
+
+
+@eqx.filter_jit
+def simulate(scenario: Scenario, controller, key, laps, steps: int, t_c=0.0) -> RunResult:
+    """Closed loop and Eq. 13 metrics; ``steps`` is static, everything else traced."""
+    trace, _ = closed_loop(scenario, controller, key, laps, steps)
+    return RunResult(trace=trace, metrics=compute_metrics(trace, scenario.dt, scenario.track, t_c))
+
+
+def baseline_controller(params: BaselineParams | None = None) -> PolicyController:
+    return PolicyController(baseline_policy, params or BaselineParams(), controller_id=0)
+
+
+def run_baseline(
+    scenario: Scenario, seed: int, laps: int, params: BaselineParams | None = None
+) -> tuple[RunResult, float]:
+    """A baseline run; returns the result and the wall time after compilation [s]."""
+    steps = default_steps(scenario, laps)
+    controller = baseline_controller(params)
+    key = jax.random.key(seed)
+    laps = jnp.asarray(laps, float)
+    simulate(scenario, controller, key, laps, steps)  # compile (and warm up)
+    start = time.perf_counter()
+    result = simulate(scenario, controller, key, laps, steps)
+    jax.block_until_ready(result)
+    return result, time.perf_counter() - start

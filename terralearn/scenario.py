@@ -1,0 +1,94 @@
+"""The scenario: everything that defines one experiment's world (paper Section IV).
+
+A :class:`Scenario` is a pytree: its physical constants (slope, friction, mass, noise,
+desired speed, ...) are traced leaves, so a sweep over terrains or vehicles is a
+``jax.vmap``; sizes that change array shapes (track resolution, substeps) are static.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._types import State
+from .dynamics import MoreauStepper, Physics, Terrain, Vehicle
+from .sensing import KalmanFilter, SensorNoise
+from .tracks import Track
+
+
+class Scenario(eqx.Module):
+    """One experiment's world.
+
+    Attributes
+    ----------
+    vehicle : :class:`~terralearn.dynamics.Vehicle` (Table 1 defaults).
+    terrain : :class:`~terralearn.dynamics.Terrain` (30 deg, ``mu_s = 5``, ``mu_w = 1``).
+    gravity : [m/s^2].
+    dt : control and measurement period [s] (Table 1: 0.2 s).
+    noise : measurement noise (Table 1).
+    estimator : the state estimator's settings.
+    track : the closed reference track (default: 4 m x 2 m ellipse).
+    desired_speed : ``V_d`` [m/s] (Section IV.A: 0.2 m/s).
+    look_ahead : look-ahead distance ``L_d`` along the track [m] (Eq. 12).
+    start : initial true state; default 0.3 m outside the track's rightmost point, at
+        rest, heading up the slope along the track (Section IV.A: "consistently displaced
+        from the reference trajectory").
+    stepper : the truth time-stepper (static settings).
+    """
+
+    vehicle: Vehicle = eqx.field(default_factory=Vehicle)
+    terrain: Terrain = eqx.field(default_factory=Terrain)
+    gravity: float | Float[Array, ""] = 9.81
+    dt: float | Float[Array, ""] = 0.2
+    noise: SensorNoise = eqx.field(default_factory=SensorNoise)
+    estimator: KalmanFilter = eqx.field(default_factory=KalmanFilter)
+    track: Track = eqx.field(default_factory=Track.ellipse)
+    desired_speed: float | Float[Array, ""] = 0.2
+    look_ahead: float | Float[Array, ""] = 0.5
+    start: State = eqx.field(
+        default_factory=lambda: jnp.array([2.3, 0.0, 0.0, 0.0, math.pi / 2, 0.0])
+    )
+    stepper: MoreauStepper = eqx.field(default_factory=MoreauStepper)
+
+    @classmethod
+    def paper(cls) -> Scenario:
+        """The paper's scenario (Table 1, Section IV); unknowns as in ``docs/model.md``."""
+        return cls()
+
+    @property
+    def physics(self) -> Physics:
+        return Physics(vehicle=self.vehicle, terrain=self.terrain, gravity=self.gravity)
+
+    def replace(self, **changes) -> Scenario:
+        """A copy with top-level fields or the shortcuts ``slope`` [rad], ``mu_s``,
+        ``mu_w`` (base terrain) replaced."""
+        terrain = self.terrain
+        for name in ("slope", "mu_s", "mu_w"):
+            if name in changes:
+                terrain = eqx.tree_at(lambda t, n=name: getattr(t, n), terrain, changes.pop(name))
+        out = eqx.tree_at(lambda s: s.terrain, self, terrain)
+        for name, value in changes.items():
+            out = eqx.tree_at(lambda s, n=name: getattr(s, n), out, value)
+        return out
+
+
+def rollout(scenario: Scenario, state0: State, actions: Float[Array, "T 2"]) -> Float[Array, "T1 6"]:
+    """Noise-free truth trajectory, shape ``(T + 1, 6)``; ``actions[k]`` is held over
+    ``[k dt, (k + 1) dt)`` after the vehicle's actuator limits. Works under ``jax.jit``
+    and ``jax.vmap``."""
+    physics = scenario.physics
+
+    def body(state, inputs):
+        index, action = inputs
+        action = scenario.vehicle.clip_action(action)
+        new, _ = scenario.stepper.step(physics, state, action, index * scenario.dt, scenario.dt)
+        return new, new
+
+    state0 = jnp.asarray(state0, dtype=float)
+    steps = jnp.arange(actions.shape[0], dtype=state0.dtype)
+    _, states = jax.lax.scan(body, state0, (steps, jnp.asarray(actions, state0.dtype)))
+    return jnp.concatenate([state0[None], states], axis=0)
