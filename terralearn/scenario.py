@@ -76,7 +76,9 @@ class Scenario(eqx.Module):
         return out
 
 
-def rollout(scenario: Scenario, state0: State, actions: Float[Array, "T 2"]) -> Float[Array, "T1 6"]:
+def rollout(
+    scenario: Scenario, state0: State, actions: Float[Array, "T 2"]
+) -> Float[Array, "T1 6"]:
     """Noise-free truth trajectory, shape ``(T + 1, 6)``; ``actions[k]`` is held over
     ``[k dt, (k + 1) dt)`` after the vehicle's actuator limits. Works under ``jax.jit``
     and ``jax.vmap``."""

@@ -57,15 +57,17 @@ class Vehicle(eqx.Module):
         """``L = a + b`` [m]."""
         return self.cg_to_rear + self.cg_to_front
 
-    def mass_diagonal(self) -> Float[Array, "3"]:
+    def mass_diagonal(self) -> Float[Array, 3]:
         """Diagonal of the generalised mass matrix for ``u = [vx, vy, omega]``."""
         return jnp.stack([jnp.asarray(self.mass, float)] * 2 + [jnp.asarray(self.inertia, float)])
 
-    def clip_action(self, action: Float[Array, "2"]) -> Float[Array, "2"]:
+    def clip_action(self, action: Float[Array, 2]) -> Float[Array, 2]:
         """Apply the actuator limits; a non-finite command becomes 0 (steer straight,
         wheels braked), the safe state of the actuators."""
         action = jnp.where(jnp.isfinite(action), action, 0.0)
-        limits = jnp.stack([jnp.asarray(self.max_steer, float), jnp.asarray(self.max_wheel_rate, float)])
+        limits = jnp.stack(
+            [jnp.asarray(self.max_steer, float), jnp.asarray(self.max_wheel_rate, float)]
+        )
         return jnp.clip(action, -limits, limits)
 
 
@@ -99,7 +101,7 @@ def surface_velocity(vehicle: Vehicle, omega_w: Scalar) -> Contacts:
 
 def normal_loads(
     vehicle: Vehicle, terrain: TerrainSample, gravity: Scalar, psi: Scalar
-) -> Float[Array, "2"]:
+) -> Float[Array, 2]:
     """Normal forces ``|F_pb3|, |F_cb3|`` on the rear and front wheel [N].
 
     Quasi-static pitch balance: the weight component normal to the plane,
@@ -112,27 +114,31 @@ def normal_loads(
     m, a, h = vehicle.mass, vehicle.cg_to_rear, vehicle.cg_height
     weight_normal = m * gravity * jnp.cos(terrain.slope)
     weight_along_b1 = -m * gravity * jnp.sin(terrain.slope) * jnp.sin(psi)
-    front = jnp.clip((a * weight_normal + h * weight_along_b1) / vehicle.wheelbase, 0.0, weight_normal)
+    front = jnp.clip(
+        (a * weight_normal + h * weight_along_b1) / vehicle.wheelbase, 0.0, weight_normal
+    )
     return jnp.stack([weight_normal - front, front])
 
 
-def gravity_force(vehicle: Vehicle, terrain: TerrainSample, gravity: Scalar) -> Float[Array, "3"]:
+def gravity_force(vehicle: Vehicle, terrain: TerrainSample, gravity: Scalar) -> Float[Array, 3]:
     """Generalised gravity force on ``u = [vx, vy, omega]``: ``-m g sin(delta)`` along
     ``y`` (down the slope) [N], no moment about the centre of mass."""
     down = -vehicle.mass * gravity * jnp.sin(terrain.slope)
     return jnp.stack([jnp.zeros_like(down), down, jnp.zeros_like(down)])
 
 
-def friction_capacity(terrain: TerrainSample, loads: Float[Array, "2"]) -> tuple[Contacts, Contacts]:
+def friction_capacity(terrain: TerrainSample, loads: Float[Array, 2]) -> tuple[Contacts, Contacts]:
     """Per-contact friction coefficient ``mu`` and Coulomb bound ``mu |F_N|`` [N]."""
     mu = jnp.stack([terrain.mu_w, terrain.mu_s, terrain.mu_w, terrain.mu_s])
     normal = jnp.stack([loads[0], loads[0], loads[1], loads[1]])
     return mu, mu * normal
 
 
-def kinetic_energy(vehicle: Vehicle, state: Float[Array, "6"]) -> Scalar:
+def kinetic_energy(vehicle: Vehicle, state: Float[Array, 6]) -> Scalar:
     """Translational plus yaw kinetic energy [J]."""
-    return 0.5 * vehicle.mass * (state[2] ** 2 + state[3] ** 2) + 0.5 * vehicle.inertia * state[5] ** 2
+    return (
+        0.5 * vehicle.mass * (state[2] ** 2 + state[3] ** 2) + 0.5 * vehicle.inertia * state[5] ** 2
+    )
 
 
 __all__ = [

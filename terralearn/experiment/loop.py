@@ -8,10 +8,10 @@ A controller is any object with the two pure methods
 
 where ``acted`` is the integer id of whoever produced the action (0: baseline, 1: learned
 policy). :class:`PolicyController` wraps a stateless ``policy(params, observation)``.
-The whole loop is compiled, and jits and vmaps over seeds and scenarios; steps after
-the lap target are marked inactive and are excluded from the metrics. The loop stops one step after the lap target is reached
-(a ``jax.lax.while_loop`` over preallocated trace buffers of length ``steps``); entries
-after that stay zero with ``active = False``.
+The whole loop is compiled, and jits and vmaps over seeds and scenarios. It stops one
+step after the lap target is reached (a ``jax.lax.while_loop`` over preallocated trace
+buffers of length ``steps``); that step and all later entries have ``active = False``
+and are excluded from the metrics (later entries stay zero).
 """
 
 from __future__ import annotations

@@ -34,7 +34,7 @@ def vector_field(t, s, action, p, eps):
     v_c = v + _cross_z(omega, r_c)
     # quasi-static normal loads with pitch load transfer at the cg height
     weight_n = m * g * np.cos(delta)
-    along_b1 = (np.array([0.0, -m * g * np.sin(delta)]) @ b1)
+    along_b1 = np.array([0.0, -m * g * np.sin(delta)]) @ b1
     n_c = min(max((a * weight_n + hcg * along_b1) / (a + b), 0.0), weight_n)
     n_p = weight_n - n_c
 
@@ -51,8 +51,10 @@ def vector_field(t, s, action, p, eps):
     F_cw2 = -mu_s * (dv_cw2 + n_c * sgn(dv_cw2)) * w2  # Eq. 30
     gravity = np.array([0.0, -m * g * np.sin(delta)])
     F = F_pb1 + F_cw1 + F_pb2 + F_cw2 + gravity
+
     def moment(r, f):
         return r[0] * f[1] - r[1] * f[0]
+
     M = moment(r_p, F_pb1 + F_pb2) + moment(r_c, F_cw1 + F_cw2)
     return np.array([vx, vy, F[0] / m, F[1] / m, omega, M / inertia])
 
@@ -64,9 +66,9 @@ def jacobian(t, s, action, p, eps):
         step = 1e-9 * max(1.0, abs(s[j]))
         e = np.zeros(6)
         e[j] = step
-        jac[:, j] = (vector_field(t, s + e, action, p, eps) - vector_field(t, s - e, action, p, eps)) / (
-            2 * step
-        )
+        jac[:, j] = (
+            vector_field(t, s + e, action, p, eps) - vector_field(t, s - e, action, p, eps)
+        ) / (2 * step)
     return jac
 
 

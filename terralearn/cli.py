@@ -1,0 +1,149 @@
+"""Command line: ``terralearn run``.
+
+Bad input gets one line on stderr naming the argument, exit status 2, no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+
+CONTROLLERS = ("baseline",)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse prints usage otherwise)
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+class UsageError(Exception):
+    """A bad argument value; the message names the argument."""
+
+
+def _finite(text):
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    return value
+
+
+def _integer(text):
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="terralearn", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    run = sub.add_parser("run", help="run one controller on the paper scenario and print metrics")
+    run.add_argument("--controller", default="baseline", help=f"one of {', '.join(CONTROLLERS)}")
+    run.add_argument("--seed", type=_integer, default=0, help="PRNG seed (noise draws)")
+    run.add_argument("--laps", type=_integer, default=10, help="laps to drive (>= 1)")
+    run.add_argument("--slope", type=_finite, help="slope [deg], in [0, 60)")
+    run.add_argument("--mu-s", type=_finite, help="lateral friction mu_s (>= 0)")
+    run.add_argument("--mu-w", type=_finite, help="longitudinal friction mu_w (>= 0)")
+    run.add_argument("--json", action="store_true", help="print one JSON object")
+    return parser
+
+
+def _validate_run(args) -> None:
+    if args.controller not in CONTROLLERS:
+        raise UsageError(
+            f"argument --controller: unknown controller {args.controller!r} "
+            f"(choose from {', '.join(CONTROLLERS)})"
+        )
+    if args.laps < 1:
+        raise UsageError(f"argument --laps: must be >= 1, got {args.laps}")
+    if args.slope is not None and not 0.0 <= args.slope < 60.0:
+        raise UsageError(f"argument --slope: must be in [0, 60) degrees, got {args.slope}")
+    for flag, value in (("--mu-s", args.mu_s), ("--mu-w", args.mu_w)):
+        if value is not None and value < 0.0:
+            raise UsageError(f"argument {flag}: must be >= 0, got {value}")
+
+
+def _enable_compilation_cache() -> None:
+    import jax
+
+    path = os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.path.join(
+        os.path.expanduser("~"), ".cache", "terralearn", "jax"
+    )
+    jax.config.update("jax_compilation_cache_dir", path)
+
+
+def _run(args) -> dict:
+    _enable_compilation_cache()
+    from .experiment import run_baseline
+    from .scenario import Scenario
+
+    changes = {}
+    if args.slope is not None:
+        changes["slope"] = math.radians(args.slope)
+    if args.mu_s is not None:
+        changes["mu_s"] = args.mu_s
+    if args.mu_w is not None:
+        changes["mu_w"] = args.mu_w
+    scenario = Scenario.paper().replace(**changes)
+    result, wall = run_baseline(scenario, args.seed, args.laps)
+    m = result.metrics
+    return {
+        "controller": args.controller,
+        "seed": args.seed,
+        "laps": int(m.laps),
+        "laps_target": args.laps,
+        "completed": bool(m.completed),
+        "sim_time_s": float(m.sim_time_s),
+        "J_r": float(m.J_r),
+        "J_v": float(m.J_v),
+        "J_tot": float(m.J_tot),
+        "wall_s": wall,
+        "slope_deg": math.degrees(float(scenario.terrain.slope)),
+        "mu_s": float(scenario.terrain.mu_s),
+        "mu_w": float(scenario.terrain.mu_w),
+    }
+
+
+def _print_table(out: dict) -> None:
+    print(
+        f"terralearn run: controller={out['controller']} seed={out['seed']} "
+        f"slope={out['slope_deg']:.1f} deg mu_s={out['mu_s']:g} mu_w={out['mu_w']:g}"
+    )
+    rows = [
+        ("laps completed", f"{out['laps']} / {out['laps_target']}"),
+        ("simulated time T_f [s]", f"{out['sim_time_s']:.1f}"),
+        ("J_r  = int |r^T/b| dt [m s]", f"{out['J_r']:.2f}"),
+        ("J_v  = int |V_d - V.b1| dt [m]", f"{out['J_v']:.2f}"),
+        ("J_tot", f"{out['J_tot']:.2f}"),
+        ("wall time after compilation [s]", f"{out['wall_s']:.3f}"),
+    ]
+    width = max(len(r[0]) for r in rows)
+    for name, value in rows:
+        print(f"  {name:<{width}}  {value}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "run":
+            _validate_run(args)
+            out = _run(args)
+            if args.json:
+                print(json.dumps(out))
+            else:
+                _print_table(out)
+    except UsageError as error:
+        print(f"terralearn: error: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,42 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def _run(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "terralearn.cli", *args], capture_output=True, text=True, timeout=300
+    )
+
+
+@pytest.mark.parametrize(
+    "args, name",
+    [
+        (["--controller", "magic"], "--controller"),
+        (["--laps", "0"], "--laps"),
+        (["--laps", "two"], "--laps"),
+        (["--slope", "60"], "--slope"),
+        (["--slope", "-1"], "--slope"),
+        (["--mu-s", "-0.5"], "--mu-s"),
+        (["--mu-w", "abc"], "--mu-w"),
+        (["--mu-w", "nan"], "--mu-w"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2(args, name):
+    proc = _run("run", *args)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and name in lines[0]
+    assert "Traceback" not in proc.stderr and proc.stdout == ""
+
+
+def test_run_json_keys():
+    proc = _run("run", "--controller", "baseline", "--laps", "1", "--seed", "2", "--json")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    for key in ("controller", "seed", "laps", "sim_time_s", "J_r", "J_v", "J_tot", "wall_s"):
+        assert key in out
+    assert out["controller"] == "baseline" and out["seed"] == 2 and out["laps"] == 1
+    assert out["J_tot"] == pytest.approx(out["J_r"] + out["J_v"], rel=1e-6)
