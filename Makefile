@@ -37,7 +37,7 @@ format: $(VENV)/.installed-dev
 	$(BIN)/ruff check --fix terralearn tests benchmarks
 
 bench: $(VENV)/.installed
-	$(BIN)/python -m benchmarks.bench_sim
+	$$(command -v taskset >/dev/null && echo taskset -c 0) $(BIN)/python -m benchmarks.bench_sim --out benchmarks/RESULTS-sim.md
 
 clean:
 	rm -rf $(VENV) .cache .pytest_cache
