@@ -11,7 +11,7 @@ import math
 import os
 import sys
 
-CONTROLLERS = ("baseline",)
+CONTROLLERS = ("baseline", "ga")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -91,6 +91,14 @@ def _run(args) -> dict:
     if args.mu_w is not None:
         changes["mu_w"] = args.mu_w
     scenario = Scenario.paper().replace(**changes)
+    if args.controller == "ga":
+        from .experiment.learner_run import run_learner
+
+        out = run_learner(scenario, args.seed, args.laps)
+        learner, result = out.pop("learner"), out.pop("result")
+        out["equations"] = learner.model_equations(result.controller_state)
+        out.update(_terrain_keys(scenario))
+        return out
     result, wall = run_baseline(scenario, args.seed, args.laps)
     m = result.metrics
     return {
@@ -104,6 +112,12 @@ def _run(args) -> dict:
         "J_v": float(m.J_v),
         "J_tot": float(m.J_tot),
         "wall_s": wall,
+        **_terrain_keys(scenario),
+    }
+
+
+def _terrain_keys(scenario) -> dict:
+    return {
         "slope_deg": math.degrees(float(scenario.terrain.slope)),
         "mu_s": float(scenario.terrain.mu_s),
         "mu_w": float(scenario.terrain.mu_w),
@@ -111,6 +125,9 @@ def _run(args) -> dict:
 
 
 def _print_table(out: dict) -> None:
+    if out["controller"] == "ga":
+        _print_learner(out)
+        return
     print(
         f"terralearn run: controller={out['controller']} seed={out['seed']} "
         f"slope={out['slope_deg']:.1f} deg mu_s={out['mu_s']:g} mu_w={out['mu_w']:g}"
@@ -128,6 +145,33 @@ def _print_table(out: dict) -> None:
         print(f"  {name:<{width}}  {value}")
 
 
+def _print_learner(out: dict) -> None:
+    print(
+        f"terralearn run: controller=ga seed={out['seed']} slope={out['slope_deg']:.1f} deg "
+        f"mu_s={out['mu_s']:g} mu_w={out['mu_w']:g}"
+    )
+    rows = [
+        ("laps completed", f"{out['laps']} / {out['laps_target']}"),
+        ("simulated time T_f [s]", f"{out['sim_time_s']:.1f}"),
+        ("first switch to the learned policy [s]", f"{out['switch_time_s']:.1f}"),
+        ("T_c control / dynamics [s]", f"{out['T_c_control']:.1f} / {out['T_c_dynamics']:.1f}"),
+        (
+            "J_r, J_v, J_tot over [T_c, T_f]",
+            f"{out['J_r']:.2f}, {out['J_v']:.2f}, {out['J_tot']:.2f}",
+        ),
+        (
+            "J_r, J_v, J_tot over [0, T_f]",
+            f"{out['J_r_full']:.2f}, {out['J_v_full']:.2f}, {out['J_tot_full']:.2f}",
+        ),
+        ("online step [ms] p50 / p99", f"{out['step_ms_p50']:.2f} / {out['step_ms_p99']:.2f}"),
+        ("wall time after compilation [s]", f"{out['wall_s']:.3f}"),
+    ]
+    width = max(len(r[0]) for r in rows)
+    for name, value in rows:
+        print(f"  {name:<{width}}  {value}")
+    print(out["equations"])
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -136,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
             _validate_run(args)
             out = _run(args)
             if args.json:
-                print(json.dumps(out))
+                print(json.dumps({k: v for k, v in out.items() if k != "equations"}))
             else:
                 _print_table(out)
     except UsageError as error:

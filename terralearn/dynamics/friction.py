@@ -37,6 +37,20 @@ def friction_force(mu: Contacts, slip: Contacts, normal: Contacts) -> Contacts:
     return -mu * (slip + normal * jnp.sign(slip))
 
 
+def projected_gauss_seidel(W, w_v, bound, sigma, sweeps: int):
+    """Projected Gauss-Seidel on Python lists of scalars (``W[i][j]``, ``w_v[i]``,
+    ``bound[i]``, ``sigma[i]``). Working on scalars with static indices lets XLA fuse the
+    whole unrolled solve, which matters when it is vmapped over many rovers."""
+    n = len(sigma)
+    sigma = list(sigma)
+    inv_diag = [1.0 / W[i][i] for i in range(n)]
+    for _ in range(sweeps):
+        for i in range(n):
+            residual = w_v[i] + sum(W[i][j] * sigma[j] for j in range(n))
+            sigma[i] = jnp.clip(sigma[i] - residual * inv_diag[i], -bound[i], bound[i])
+    return sigma
+
+
 def solve_box_qp(
     W: Float[Array, "4 4"],
     w_v: Contacts,
@@ -49,12 +63,12 @@ def solve_box_qp(
     ``W`` is symmetric positive semi-definite with a positive diagonal. The loop is
     unrolled (``sweeps`` is static), which keeps the compiled step branch-free and fast.
     """
-    # Work on Python lists of scalars: static indexing keeps every update fusable.
-    sigma = [sigma0[i] for i in range(4)]
-    rows = [[W[i, j] for j in range(4)] for i in range(4)]
-    inv_diag = [1.0 / rows[i][i] for i in range(4)]
-    for _ in range(sweeps):
-        for i in range(4):
-            residual = w_v[i] + sum(rows[i][j] * sigma[j] for j in range(4))
-            sigma[i] = jnp.clip(sigma[i] - residual * inv_diag[i], -bound[i], bound[i])
+    n = W.shape[0]
+    sigma = projected_gauss_seidel(
+        [[W[i, j] for j in range(n)] for i in range(n)],
+        [w_v[i] for i in range(n)],
+        [bound[i] for i in range(n)],
+        [sigma0[i] for i in range(n)],
+        sweeps,
+    )
     return jnp.stack(sigma)

@@ -4,10 +4,11 @@ actuator limits -> truth, one control period ``dt`` at a time.
 A controller is any object with the two pure methods
 
     init(key, observation) -> controller_state
-    step(controller_state, observation, time) -> (controller_state, action, acted)
+    step(controller_state, observation, time) -> (controller_state, action, info)
 
-where ``acted`` is the integer id of whoever produced the action (0: baseline, 1: learned
-policy). :class:`PolicyController` wraps a stateless ``policy(params, observation)``.
+where ``info`` is a pytree with an integer field ``acted`` (who produced the action, 0:
+baseline, 1: learned policy); the whole ``info`` is recorded in the trace.
+:class:`PolicyController` wraps a stateless ``policy(params, observation)``.
 The whole loop is compiled, and jits and vmaps over seeds and scenarios. It stops one
 step after the lap target is reached (a ``jax.lax.while_loop`` over preallocated trace
 buffers of length ``steps``); that step and all later entries have ``active = False``
@@ -30,6 +31,10 @@ from ..scenario import Scenario
 from ..tracks import nearest, progress_increment
 
 
+class PolicyInfo(eqx.Module):
+    acted: Array
+
+
 class PolicyController(eqx.Module):
     """A stateless ``policy(params, observation) -> action`` as a controller."""
 
@@ -43,7 +48,11 @@ class PolicyController(eqx.Module):
 
     def step(self, state, observation: Observation, time):
         del time
-        return state, self.policy(self.params, observation), jnp.int32(self.controller_id)
+        return (
+            state,
+            self.policy(self.params, observation),
+            PolicyInfo(jnp.int32(self.controller_id)),
+        )
 
 
 class Trace(eqx.Module):
@@ -65,6 +74,7 @@ class Trace(eqx.Module):
     slipping : whether each contact slipped during the period.
     slip_fraction : fraction of the period each contact slipped.
     travelled : along-track distance travelled at ``t_k`` [m].
+    controller : the controller's per-step ``info`` (e.g. learned coefficients, gains).
     active : ``True`` until the lap target is reached (steps counted in the metrics).
     """
 
@@ -82,6 +92,7 @@ class Trace(eqx.Module):
     slip_fraction: Float[Array, "T 4"]
     travelled: Float[Array, " T"]
     active: Bool[Array, " T"]
+    controller: object = None
 
 
 class _Carry(eqx.Module):
@@ -145,7 +156,7 @@ def closed_loop(
             lambda: sensing.update(scenario.estimator, carry.estimator, z, dt),
         )
         obs = make_observation(est.mean)
-        controller_state, action, acted = controller.step(carry.controller, obs, time)
+        controller_state, action, info = controller.step(carry.controller, obs, time)
         action = scenario.vehicle.clip_action(action)
         new_truth, contact = scenario.stepper.step(physics, truth, action, time, dt)
 
@@ -163,12 +174,13 @@ def closed_loop(
             action=action,
             distance=near.signed_distance,
             speed_error=scenario.desired_speed - truth[2:4] @ b1,
-            acted=acted,
+            acted=info.acted,
             slip_velocity=contact.slip_velocity,
             slipping=contact.slipping,
             slip_fraction=contact.slip_fraction,
             travelled=travelled,
             active=active,
+            controller=info,
         )
         new_carry = _Carry(
             truth=new_truth,

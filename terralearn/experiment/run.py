@@ -16,8 +16,11 @@ from .metrics import Metrics, compute_metrics
 
 
 class RunResult(eqx.Module):
+    """A run's trace, its Eq. 13 metrics and the controller's final state."""
+
     trace: Trace
     metrics: Metrics
+    controller_state: object = None
 
 
 def default_steps(scenario: Scenario, laps: int, time_factor: float = 4.0) -> int:
@@ -31,8 +34,9 @@ def default_steps(scenario: Scenario, laps: int, time_factor: float = 4.0) -> in
 @eqx.filter_jit
 def simulate(scenario: Scenario, controller, key, laps, steps: int, t_c=0.0) -> RunResult:
     """Closed loop and Eq. 13 metrics; ``steps`` is static, everything else traced."""
-    trace, _ = closed_loop(scenario, controller, key, laps, steps)
-    return RunResult(trace=trace, metrics=compute_metrics(trace, scenario.dt, scenario.track, t_c))
+    trace, final = closed_loop(scenario, controller, key, laps, steps)
+    metrics = compute_metrics(trace, scenario.dt, scenario.track, t_c)
+    return RunResult(trace=trace, metrics=metrics, controller_state=final)
 
 
 def baseline_controller(params: BaselineParams | None = None) -> PolicyController:

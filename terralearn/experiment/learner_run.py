@@ -1,0 +1,109 @@
+"""A learner run: batch closed loop for the results, then the same learner replayed in
+online mode (one Python call per control period) to measure its compute per step."""
+
+from __future__ import annotations
+
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..learn import Learner, LearnerConfig, OnlineLearner
+from ..scenario import Scenario
+from .convergence import control_convergence_time, dynamics_convergence_time
+from .run import default_steps, simulate
+
+
+def online_step_times(learner: Learner, scenario: Scenario, key, measurements) -> np.ndarray:
+    """Wall time [s] of each online ``step`` (after compilation) over ``measurements``,
+    and the actions, for comparison with the batch run."""
+    online = OnlineLearner(learner=learner, scenario=scenario)
+    step = eqx.filter_jit(online.step)
+    state = online.init(key, measurements[0])
+    jax.block_until_ready(step(state, measurements[0], jnp.asarray(0.0)))  # compile
+    times, actions = [], []
+    for k, z in enumerate(measurements):
+        start = time.perf_counter()
+        state, action, _ = step(state, z, jnp.asarray(k * float(scenario.dt)))
+        action = jax.block_until_ready(action)
+        times.append(time.perf_counter() - start)
+        actions.append(np.asarray(action))
+    return np.asarray(times), np.asarray(actions)
+
+
+def run_learner(
+    scenario: Scenario, seed: int, laps: int, config: LearnerConfig | None = None, time_online=True
+) -> dict:
+    """Run the GA learner on ``scenario``; returns the summary (see ``terralearn run``),
+    plus ``"result"`` (the batch :class:`RunResult`) and ``"learner"``."""
+    learner = Learner.for_scenario(scenario, config)
+    steps = default_steps(scenario, laps)
+    key = jax.random.key(seed)
+    laps_arr = jnp.asarray(float(laps))
+    jax.block_until_ready(simulate(scenario, learner, key, laps_arr, steps))  # compile
+    start = time.perf_counter()
+    result = simulate(scenario, learner, key, laps_arr, steps)
+    jax.block_until_ready(result)
+    wall = time.perf_counter() - start
+
+    trace = result.trace
+    n = int(np.sum(np.asarray(trace.active)))
+    info = trace.controller
+    times = np.asarray(trace.time[:n])
+    est = info.estimates
+    values = np.asarray(est.value[:n])
+    identifiable = np.asarray(est.identifiable[n - 1])
+    truth = np.array([float(scenario.terrain.mu_s), float(scenario.terrain.mu_w)])
+    t_dyn = dynamics_convergence_time(times, values, identifiable, truth)
+    t_ctrl = control_convergence_time(
+        times, np.asarray(trace.acted[:n]), np.asarray(trace.distance[:n])
+    )
+    acted = np.asarray(trace.acted[:n])
+    switch = np.flatnonzero(acted == 1)
+    t_c = t_ctrl if np.isfinite(t_ctrl) else 0.0
+    from .metrics import compute_metrics
+
+    metrics = compute_metrics(trace, scenario.dt, scenario.track, t_c)
+    full = compute_metrics(trace, scenario.dt, scenario.track, 0.0)
+    out = {
+        "controller": "ga",
+        "seed": seed,
+        "laps": int(metrics.laps),
+        "laps_target": laps,
+        "completed": bool(metrics.completed),
+        "sim_time_s": float(metrics.sim_time_s),
+        "T_c": t_c,
+        "J_r": float(metrics.J_r),
+        "J_v": float(metrics.J_v),
+        "J_tot": float(metrics.J_tot),
+        "J_r_full": float(full.J_r),
+        "J_v_full": float(full.J_v),
+        "J_tot_full": float(full.J_tot),
+        "wall_s": wall,
+    }
+    low, high = np.asarray(est.low[n - 1]), np.asarray(est.high[n - 1])
+    for i, name in enumerate(learner.model.names):
+        out[f"{name}_hat"] = float(values[-1, i])
+        out[f"{name}_ci"] = [float(low[i]), float(high[i])]
+        out[f"{name}_identifiable"] = bool(identifiable[i])
+    out["T_c_dynamics"] = t_dyn
+    out["T_c_control"] = t_ctrl
+    out["switch_time_s"] = float(times[switch[0]]) if switch.size else float("nan")
+    out["switches"] = int(np.sum(np.diff(acted) != 0))
+    out["learned_fraction"] = float(np.mean(acted == 1))
+    gains = np.asarray(info.gains[n - 1])
+    out["K"] = np.asarray(learner.policy.gains(gains)).tolist()
+    if time_online:
+        step_times, actions = online_step_times(learner, scenario, key, trace.measurement[: n + 1])
+        out["step_ms_p50"] = float(np.median(step_times) * 1e3)
+        out["step_ms_p99"] = float(np.percentile(step_times, 99) * 1e3)
+        # agreement to float rounding; a GA tie-break can amplify it later (docs/learner.md)
+        diff = np.abs(actions - np.asarray(trace.action[: n + 1])).max(axis=1)
+        out["online_batch_steps_agreeing"] = (
+            int(np.argmax(diff > 1e-4)) if np.any(diff > 1e-4) else n + 1
+        )
+    out["result"] = result
+    out["learner"] = learner
+    return out

@@ -1,0 +1,24 @@
+"""The co-evolving GA learner: operators, populations, models, policies, fitness."""
+
+from .fitness import control_fitness, inverse_model, window_dynamics_fitness
+from .learner import Estimates, Learner, LearnerConfig, LearnerInfo, LearnerState, OnlineLearner
+from .models import FrictionModel, ModelContext
+from .policies import GainPolicy
+from .population import Population, PopulationState
+
+__all__ = [
+    "Estimates",
+    "FrictionModel",
+    "GainPolicy",
+    "Learner",
+    "LearnerConfig",
+    "LearnerInfo",
+    "LearnerState",
+    "ModelContext",
+    "OnlineLearner",
+    "Population",
+    "PopulationState",
+    "control_fitness",
+    "inverse_model",
+    "window_dynamics_fitness",
+]

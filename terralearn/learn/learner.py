@@ -1,0 +1,650 @@
+"""The co-evolving learner (paper Sections III.A-B, IV.B; Eqs. 1-16; Table 2).
+
+One learner step per control period:
+
+1. push the new state estimate into fixed-size histories (memory never grows);
+2. evaluate the dynamics population on the recorded transitions (Eq. 4, or the
+   evidence window) and rank it;
+3. update the learner's model-based velocities and the accumulated information about
+   every coefficient (intervals, identifiability);
+4. evaluate the control population by rolling the learned model ``n`` steps ahead
+   under each candidate's policy (Eq. 7) and rank it;
+5. decide who acts: the learned policy once the smoothed prediction and tracking errors
+   are below their thresholds, the baseline before that and whenever they exceed the
+   fallback thresholds;
+6. breed the next generation of both populations (``Population.ask``), injecting a
+   uniform random dynamics member and the least-squares inverse-model policy.
+
+Every step is a pure function of ``(state, observation, time)``; the same function
+runs once per control period from Python (:class:`OnlineLearner`) and inside the
+compiled closed loop (``terralearn.experiment``). Design notes: ``docs/learner.md``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from .. import sensing
+from .._types import Key
+from ..control import BaselineParams, Observation, baseline_policy, observe
+from ..dynamics import MoreauStepper
+from ..scenario import Scenario
+from ..tracks import Track
+from . import fitness as fit
+from . import operators
+from .models import FrictionModel, ModelContext
+from .policies import GainPolicy
+from .population import Population, PopulationState
+
+BASELINE, LEARNED = 0, 1
+
+
+class LearnerConfig(eqx.Module):
+    """Learner settings (Table 2 where the paper gives them; ``docs/learner.md``).
+
+    Attributes
+    ----------
+    dynamics_size, control_size : population sizes (Table 2: 8, 8).
+    elite : ``C_f`` survivors (Table 2: 3). crossover_rate: ``C_r`` (0.67).
+    dynamics_horizon : ``m``, steps propagated for Eq. 4 in the paper mode (1).
+    control_horizon : ``n``, steps rolled ahead for Eq. 7 (2).
+    fitness : ``"window"`` (evidence over the last ``window`` transitions, default) or
+        ``"paper"`` (Eq. 4 literally, from the estimate ``m`` steps back).
+    window : ``W`` transitions in the window fitness.
+    inverse_window : ``h`` steps for the inverse model (Eqs. 8-10); not in the paper.
+    inject_estimate : also inject the accumulated-evidence estimate into the dynamics
+        population (an extension; ``C_n`` becomes 2).
+    state_weights : ``w_s`` (Table 2), on ``[x, y, vx, vy, psi, omega]``.
+    tracking_weights : ``w_r`` (Table 2, first three entries), on ``[x, y, V . b1]``.
+    gain_weights : ``w_K`` (Table 2, first six of its seven entries).
+    smoothing_time : time constant of the smoothed errors [s].
+    switch_prediction_error, switch_tracking_error : the learned policy takes over when
+        both smoothed errors are below these [m].
+    fallback_prediction_error, fallback_distance : the baseline takes back control when
+        the smoothed prediction error or the smoothed true-track distance estimate
+        exceed these [m].
+    min_learning_time : no switch before this much driving [s].
+    identifiable_rel_width : a coefficient is identifiable when its 95% interval's
+        half-width is at most this fraction of its value.
+    generations_per_step : GA generations per control period.
+    control_substeps : substeps of the model's stepper inside the control fitness (the
+        tracking error over ``n`` periods needs far less resolution than the friction
+        identification).
+    control_starts : the control fitness averages over this many recent start states
+        (1: the paper's, from the current state only).
+    """
+
+    dynamics_size: int = eqx.field(static=True, default=8)
+    control_size: int = eqx.field(static=True, default=8)
+    elite: int = eqx.field(static=True, default=3)
+    crossover_rate: float = 0.67
+    dynamics_horizon: int = eqx.field(static=True, default=1)
+    control_horizon: int = eqx.field(static=True, default=2)
+    fitness: str = eqx.field(static=True, default="window")
+    window: int = eqx.field(static=True, default=4)
+    inverse_window: int = eqx.field(static=True, default=20)
+    inject_estimate: bool = eqx.field(static=True, default=True)
+    generations_per_step: int = eqx.field(static=True, default=1)
+    control_substeps: int = eqx.field(static=True, default=20)
+    control_starts: int = eqx.field(static=True, default=4)
+    state_weights: Float[Array, 6] = eqx.field(
+        default_factory=lambda: jnp.array([1e3, 1e3, 0.0, 0.0, 180.0 / math.pi, 0.0])
+    )
+    tracking_weights: Float[Array, 3] = eqx.field(
+        default_factory=lambda: jnp.array([1.0, 1.0, 0.01])
+    )
+    gain_weights: Float[Array, 6] = eqx.field(
+        default_factory=lambda: jnp.array([0.0, 1e-7, 0.0, 0.0, 0.0, 1e-7])
+    )
+    smoothing_time: float = 5.0
+    switch_prediction_error: float = 2e-3
+    switch_tracking_error: float = 0.05
+    fallback_prediction_error: float = 1e-2
+    fallback_distance: float = 0.3
+    min_learning_time: float = 20.0
+    identifiable_rel_width: float = 0.05
+    evidence_forgetting: float = 0.995
+    evidence_weight: float = 1.0
+
+
+class Estimates(eqx.Module):
+    """What the data so far say about each coefficient."""
+
+    value: Float[Array, " D"]
+    low: Float[Array, " D"]
+    high: Float[Array, " D"]
+    std: Float[Array, " D"]
+    identifiable: Bool[Array, " D"]
+    evidence: Float[Array, " D"]  # the accumulated-evidence (Gauss-Newton) estimate
+
+
+class LearnerState(eqx.Module):
+    key: Key
+    dynamics: PopulationState
+    control: PopulationState
+    poses: Float[Array, "H 3"]  # estimated poses, oldest first
+    velocities: Float[Array, "H 3"]  # model-based [vx, vy, omega]
+    actions: Float[Array, "H 2"]  # applied actions (after actuator limits)
+    features: Float[Array, "H F"]  # policy features at each step
+    valid: Bool[Array, " H"]
+    estimates: Float[Array, "H 6"]  # the estimator's full states (paper-mode fitness)
+    information: Float[Array, "C D D"]  # per pose component: sum J^T J
+    gradient: Float[Array, "C D"]  # per pose component: sum J^T (J theta0 - r0)
+    residual_ss: Float[Array, " C"]
+    residual_count: Float[Array, ""]
+    prediction_error: Float[Array, ""]  # smoothed one-step position error [m]
+    tracking_error: Float[Array, ""]  # smoothed predicted tracking error [m]
+    distance_error: Float[Array, ""]  # smoothed |distance to track| of the estimate [m]
+    learned_active: Bool[Array, ""]
+    first_switch_time: Float[Array, ""]
+    switches: Int[Array, ""]
+    steps: Int[Array, ""]
+
+
+class LearnerInfo(eqx.Module):
+    """Per-step output for the trace."""
+
+    ga_best: Float[Array, " D"]
+    acted: Int[Array, ""]
+    model_best: Float[Array, " D"]
+    estimates: Estimates
+    gains: Float[Array, " G"]
+    prediction_error: Float[Array, ""]
+    tracking_error: Float[Array, ""]
+    dynamics_fitness: Float[Array, ""]
+    control_fitness: Float[Array, ""]
+
+
+def _shift(buffer, value):
+    return jnp.concatenate([buffer[1:], value[None]], axis=0)
+
+
+class Learner(eqx.Module):
+    """The GA learner with the baseline as fallback, as a closed-loop controller.
+
+    Build it with :meth:`Learner.for_scenario`. Controller protocol (the runner's):
+    ``init(key, observation) -> state`` and
+    ``step(state, observation, time) -> (state, action, info)``.
+    """
+
+    config: LearnerConfig
+    model: FrictionModel
+    policy: GainPolicy
+    context: ModelContext
+    control_context: ModelContext
+    baseline: BaselineParams
+    track: Track
+    desired_speed: Float[Array, ""] | float
+    look_ahead: Float[Array, ""] | float
+    dynamics_population: Population
+    control_population: Population
+
+    @classmethod
+    def for_scenario(
+        cls,
+        scenario: Scenario,
+        config: LearnerConfig | None = None,
+        model=None,
+        policy=None,
+        baseline: BaselineParams | None = None,
+        model_stepper: MoreauStepper | None = None,
+    ) -> Learner:
+        """A learner that knows what a rover's designer knows: its own geometry and mass,
+        gravity, the slope (Eq. 16's ``delta``), the track and the desired speed, but not
+        the friction coefficients. ``model_stepper`` defaults to the simulator's own."""
+        config = config or LearnerConfig()
+        model = model or FrictionModel()
+        policy = policy or GainPolicy()
+        context = ModelContext(
+            vehicle=scenario.vehicle,
+            gravity=scenario.gravity,
+            slope=scenario.terrain.slope,
+            dt=scenario.dt,
+            stepper=model_stepper or scenario.stepper,
+        )
+        control_context = eqx.tree_at(
+            lambda c: c.stepper, context, MoreauStepper(substeps=config.control_substeps)
+        )
+        injected = 2 if config.inject_estimate else 1
+        dyn = Population(
+            lower=model.lower,
+            upper=model.upper,
+            size=config.dynamics_size,
+            elite=config.elite,
+            injected=injected,
+            crossover_rate=config.crossover_rate,
+        )
+        ctrl = Population(
+            lower=policy.lower,
+            upper=policy.upper,
+            size=config.control_size,
+            elite=config.elite,
+            injected=1,
+            crossover_rate=config.crossover_rate,
+        )
+        return cls(
+            config=config,
+            model=model,
+            policy=policy,
+            context=context,
+            control_context=control_context,
+            baseline=baseline or BaselineParams(wheelbase=scenario.vehicle.wheelbase),
+            track=scenario.track,
+            desired_speed=scenario.desired_speed,
+            look_ahead=scenario.look_ahead,
+            dynamics_population=dyn,
+            control_population=ctrl,
+        )
+
+    @property
+    def history(self) -> int:
+        c = self.config
+        return max(c.window, c.inverse_window, c.dynamics_horizon) + 1
+
+    # ------------------------------------------------------------------ init
+    def init(self, key: Key, observation: Observation) -> LearnerState:
+        key, key_d, key_c = jax.random.split(key, 3)
+        H = self.history
+        D = self.model.lower.shape[0]
+        features = self.policy.features(observation)
+        zero = jnp.zeros((), float)
+        return LearnerState(
+            key=key,
+            dynamics=self.dynamics_population.init(key_d),
+            control=self.control_population.init(key_c),
+            poses=jnp.zeros((H, 3)),
+            velocities=jnp.zeros((H, 3)),
+            actions=jnp.zeros((H, 2)),
+            features=jnp.zeros((H, features.shape[0])),
+            valid=jnp.zeros((H,), bool),
+            estimates=jnp.zeros((H, 6)),
+            information=jnp.zeros((3, D, D)),
+            gradient=jnp.zeros((3, D)),
+            residual_ss=jnp.zeros((3,)),
+            residual_count=zero,
+            prediction_error=jnp.asarray(jnp.inf),
+            tracking_error=jnp.asarray(jnp.inf),
+            distance_error=zero,
+            learned_active=jnp.zeros((), bool),
+            first_switch_time=jnp.asarray(jnp.nan),
+            switches=jnp.zeros((), jnp.int32),
+            steps=jnp.zeros((), jnp.int32),
+        )
+
+    # ------------------------------------------------------------ estimates
+    def _residual_variance(self, state: LearnerState):
+        D = self.model.lower.shape[0]
+        n = jnp.maximum(state.residual_count, 1.0)
+        floor = jnp.array([1e-10, 1e-10, 1e-11])  # below any sensor's noise [m^2, m^2, rad^2]
+        return jnp.maximum(state.residual_ss / jnp.maximum(n - D, 1.0), floor)
+
+    def _information(self, state: LearnerState, variance):
+        return jnp.sum(state.information / variance[:, None, None], axis=0)
+
+    def estimates(self, state: LearnerState) -> Estimates:
+        """Coefficient estimates from the accumulated one-step prediction errors
+        (Gauss-Newton information with per-component residual variances, a weak prior of
+        one bound range) and the GA's best member where the data do not identify them."""
+        D = self.model.lower.shape[0]
+        variance = self._residual_variance(state)
+        span = self.model.upper - self.model.lower
+        prior_precision = 1.0 / span**2
+        prior_mean = 0.5 * (self.model.upper + self.model.lower)
+        A = self._information(state, variance) + jnp.diag(prior_precision)
+        b = jnp.sum(state.gradient / variance[:, None], axis=0) + prior_precision * prior_mean
+        cov = fit.spd_inverse(A)
+        theta = cov @ b
+        std = jnp.sqrt(jnp.maximum(jnp.diagonal(cov), 0.0))
+        half = 1.96 * std
+        scale = jnp.maximum(jnp.abs(theta), 1e-3)
+        identifiable = (half <= self.config.identifiable_rel_width * scale) & (
+            state.residual_count > D
+        )
+        identifiable &= (theta >= self.model.lower) & (theta <= self.model.upper)
+        ga = state.dynamics.best
+        value = jnp.where(identifiable, theta, ga)
+        low = jnp.clip(
+            jnp.where(identifiable, theta - half, jnp.minimum(theta - half, ga)),
+            self.model.lower,
+            self.model.upper,
+        )
+        high = jnp.clip(
+            jnp.where(identifiable, theta + half, jnp.maximum(theta + half, ga)),
+            self.model.lower,
+            self.model.upper,
+        )
+        evidence = jnp.clip(theta, self.model.lower, self.model.upper)
+        return Estimates(
+            value=value, low=low, high=high, std=std, identifiable=identifiable, evidence=evidence
+        )
+
+    # ------------------------------------------------------------------ step
+    def step(self, state: LearnerState, observation: Observation, time):
+        """One control period; returns ``(state, action, info)``."""
+        c = self.config
+        ctx = self.context
+        estimate = observation.state
+        pose = estimate[jnp.array([0, 1, 4])]
+
+        # 1. model-based velocity for the previous step is already stored; push this step
+        #    with the estimator's velocities for now (replaced below by the model's).
+        poses = _shift(state.poses, pose)
+        velocities = _shift(state.velocities, estimate[jnp.array([2, 3, 5])])
+        valid = _shift(state.valid, jnp.ones((), bool))
+        history = _shift(state.estimates, estimate)
+        # transitions j-1 -> j exist where both ends are valid
+        starts = jnp.concatenate(
+            [poses[:-1, :2], velocities[:-1, :2], poses[:-1, 2:], velocities[:-1, 2:]], axis=1
+        )
+        targets = jnp.concatenate(
+            [
+                poses[1:, :2],
+                jnp.zeros_like(poses[1:, :2]),
+                poses[1:, 2:],
+                jnp.zeros_like(poses[1:, 2:]),
+            ],
+            axis=1,
+        )
+        transition_valid = valid[:-1] & valid[1:]
+        actions = state.actions  # actions[j] was applied after pose j (j < H - 1 matter)
+        applied_to = actions[1:]  # action applied at step j-1, aligned with transitions
+
+        W = c.window
+        key, key_d, key_c, key_r = jax.random.split(state.key, 4)
+
+        # Every one-step prediction of this step in two batched model calls: each member on
+        # the last W transitions, and the linearisation point with central differences
+        # on the newest one (the residual's Jacobian for the evidence). Each prediction
+        # is a two-step chain with a pose reset: from the estimate two steps back to get
+        # the velocities one step back (the estimator's velocities are poor, see
+        # docs/model.md section 7), then from the estimated pose one step back with those
+        # velocities to the current pose, which is compared.
+        P = self.dynamics_population.size
+        dyn_state = state.dynamics
+        members = dyn_state.members
+        D = members.shape[1]
+        # linearisation point of the accumulated evidence: the GA's best member, which
+        # the evidence prior in the window fitness keeps from drifting where the recent
+        # window is silent
+        theta_prev = state.dynamics.best
+        step_size = 1e-2 * jnp.maximum(jnp.abs(theta_prev), 0.1)
+        probes = theta_prev + jnp.concatenate(
+            [jnp.zeros((1, D)), jnp.diag(step_size), -jnp.diag(step_size)], axis=0
+        )
+        n_probe = 2 * D + 1
+        batch_theta = jnp.concatenate([jnp.repeat(members, W, axis=0), probes], axis=0)
+
+        def tile(window, last):
+            return jnp.concatenate(
+                [
+                    jnp.tile(window, (P,) + (1,) * (window.ndim - 1)),
+                    jnp.repeat(last[None], n_probe, 0),
+                ]
+            )
+
+        predict = jax.vmap(self.model.predict, (0, 0, 0, None))
+        chain_valid = valid[-W - 2 : -2]
+        first_leg = predict(
+            batch_theta,
+            tile(history[-W - 2 : -2], history[-3]),
+            tile(applied_to[-W - 1 : -1], applied_to[-2]),
+            ctx,
+        )
+        second_start = tile(starts[-W:], starts[-1])
+        chain_ok = tile(chain_valid, chain_valid[-1])
+        second_start = jnp.where(
+            chain_ok[:, None] & jnp.all(jnp.isfinite(first_leg), axis=1, keepdims=True),
+            second_start.at[:, jnp.array([2, 3, 5])].set(first_leg[:, jnp.array([2, 3, 5])]),
+            second_start,
+        )
+        predictions = predict(batch_theta, second_start, tile(applied_to[-W:], applied_to[-1]), ctx)
+        window_predictions = predictions[: P * W].reshape(P, W, -1)
+        probe_predictions = predictions[P * W :]
+
+        if c.fitness == "paper":
+            m = c.dynamics_horizon
+
+            def paper_fitness(theta):
+                q = fit.paper_dynamics_fitness(
+                    self.model,
+                    ctx,
+                    theta,
+                    history[-1 - m],
+                    applied_to[-m:],
+                    estimate,
+                    c.state_weights,
+                )
+                return jnp.where(jnp.all(valid[-1 - m :]), q, 0.0)
+
+            q = jax.vmap(paper_fitness)(members)
+        else:
+            # whitened window errors plus the older evidence as a Gauss-Newton quadratic
+            # (the marginalisation of a sliding-window estimator; docs/learner.md)
+            variance = self._residual_variance(state)
+            window = jax.vmap(fit.window_dynamics_fitness, (0, None, None, None))(
+                window_predictions, targets[-W:], transition_valid[-W:], 1.0 / variance
+            ) * jnp.maximum(jnp.sum(transition_valid[-W:]), 1)
+            prior = self.estimates(state)
+            A = self._information(state, variance)
+            delta = members - prior.evidence
+            q = window + c.evidence_weight * jnp.einsum("pd,de,pe->p", delta, A, delta)
+        dyn_state = self.dynamics_population.tell(dyn_state, q)
+        theta_best = dyn_state.best
+
+        # 2. accumulate evidence on the newest transition, linearised at the previous best
+        has_transition = transition_valid[-1]
+        predicted_now = probe_predictions[0]
+        r0 = fit.pose_error(predicted_now, targets[-1])
+        plus = jax.vmap(fit.pose_error, (0, None))(probe_predictions[1 : D + 1], targets[-1])
+        minus = jax.vmap(fit.pose_error, (0, None))(probe_predictions[D + 1 :], targets[-1])
+        J = ((plus - minus) / (2.0 * step_size[:, None])).T  # (3, D)
+        finite = has_transition & jnp.all(jnp.isfinite(r0)) & jnp.all(jnp.isfinite(J))
+        J = jnp.where(finite, J, 0.0)
+        r0 = jnp.where(finite, r0, 0.0)
+        keep = c.evidence_forgetting
+        information = keep * state.information + jnp.einsum("cd,ce->cde", J, J)
+        gradient = keep * state.gradient + J * (J @ theta_prev - r0)[:, None]
+        residual_ss = keep * state.residual_ss + r0**2
+        residual_count = keep * state.residual_count + finite.astype(float)
+
+        # model-based velocity at this step (the learned model's one-step prediction)
+        model_velocity = jnp.where(
+            finite, predicted_now[jnp.array([2, 3, 5])], estimate[jnp.array([2, 3, 5])]
+        )
+        velocities = velocities.at[-1].set(model_velocity)
+        learner_state_vec = jnp.stack(
+            [pose[0], pose[1], model_velocity[0], model_velocity[1], pose[2], model_velocity[2]]
+        )
+
+        # smoothed one-step position prediction error of the best model [m]
+        alpha = jnp.clip(ctx.dt / c.smoothing_time, 0.0, 1.0)
+        step_error = jnp.sqrt(r0[0] ** 2 + r0[1] ** 2)
+
+        def smooth(old, new, ok):
+            updated = jnp.where(jnp.isfinite(old), old + alpha * (new - old), new)
+            return jnp.where(ok, updated, old)
+
+        prediction_error = smooth(state.prediction_error, step_error, finite)
+
+        # 3. control population: roll the learned model n steps ahead
+        estimates = self.estimates(
+            eqx.tree_at(
+                lambda s: (s.information, s.gradient, s.residual_ss, s.residual_count, s.dynamics),
+                state,
+                (information, gradient, residual_ss, residual_count, dyn_state),
+            )
+        )
+        theta_model = estimates.value
+        obs_learner = observe(
+            self.track,
+            learner_state_vec,
+            self.desired_speed,
+            self.look_ahead,
+            ctx.slope,
+            ctx.vehicle.cg_to_rear,
+        )
+
+        # start states: this step and the last few, with the model-based velocities
+        S = c.control_starts
+        recent = jnp.concatenate(
+            [poses[-S:, :2], velocities[-S:, :2], poses[-S:, 2:], velocities[-S:, 2:]], axis=1
+        )
+        recent = recent.at[-1].set(learner_state_vec)
+        recent = jnp.where(valid[-S:, None], recent, learner_state_vec)
+
+        def control_fitness(theta_k):
+            return fit.control_fitness(
+                self.model,
+                self.control_context,
+                self.policy,
+                theta_model,
+                theta_k,
+                recent,
+                self.track,
+                self.desired_speed,
+                self.look_ahead,
+                c.control_horizon,
+                c.tracking_weights,
+                c.gain_weights,
+            )
+
+        ctrl_state = self.control_population.tell(
+            state.control, jax.vmap(control_fitness)(state.control.members)
+        )
+        theta_k = ctrl_state.best
+        tracking_now = jnp.sqrt(
+            jnp.maximum(ctrl_state.best_fitness - jnp.sum(c.gain_weights * theta_k**2), 0.0)
+        )
+        tracking_error = smooth(state.tracking_error, tracking_now, jnp.isfinite(tracking_now))
+        distance_error = smooth(state.distance_error, jnp.abs(observation.distance), True)
+
+        # 4. who acts
+        ready = (time >= c.min_learning_time) & (prediction_error < c.switch_prediction_error)
+        ready &= tracking_error < c.switch_tracking_error
+        fallback = (prediction_error > c.fallback_prediction_error) | (
+            distance_error > c.fallback_distance
+        )
+        active = jnp.where(state.learned_active, ~fallback, ready & ~fallback)
+        learned_action = self.policy.action(theta_k, obs_learner)
+        baseline_action = baseline_policy(self.baseline, observation)
+        action = jnp.where(
+            active & jnp.all(jnp.isfinite(learned_action)), learned_action, baseline_action
+        )
+        acted = jnp.where(active, LEARNED, BASELINE).astype(jnp.int32)
+        applied = ctx.vehicle.clip_action(action)
+        switched = active != state.learned_active
+        first_switch = jnp.where(
+            jnp.isnan(state.first_switch_time) & active,
+            jnp.asarray(time, float),
+            state.first_switch_time,
+        )
+
+        # 5. next generations
+        features = _shift(state.features, self.policy.features(obs_learner))
+        new_actions = _shift(state.actions, applied)
+        K_inverse = fit.inverse_model(
+            features[-c.inverse_window :],
+            new_actions[-c.inverse_window :],
+            valid[-c.inverse_window :],
+        )
+        injected_control = self.policy.from_matrix(K_inverse)[None]
+        random_member = operators.uniform_member(key_r, self.model.lower, self.model.upper)
+        injected_dyn = random_member[None]
+        if c.inject_estimate:
+            injected_dyn = jnp.concatenate([injected_dyn, estimates.value[None]], axis=0)
+        next_dyn = self.dynamics_population.ask(key_d, dyn_state, injected_dyn)
+        next_ctrl = self.control_population.ask(key_c, ctrl_state, injected_control)
+
+        new_state = LearnerState(
+            key=key,
+            dynamics=next_dyn,
+            control=next_ctrl,
+            poses=poses,
+            velocities=velocities,
+            actions=new_actions,
+            features=features,
+            valid=valid,
+            estimates=history,
+            information=information,
+            gradient=gradient,
+            residual_ss=residual_ss,
+            residual_count=residual_count,
+            prediction_error=prediction_error,
+            tracking_error=tracking_error,
+            distance_error=distance_error,
+            learned_active=active,
+            first_switch_time=first_switch,
+            switches=state.switches + switched.astype(jnp.int32),
+            steps=state.steps + 1,
+        )
+        info = LearnerInfo(
+            ga_best=theta_best,
+            acted=acted,
+            model_best=theta_best,
+            estimates=estimates,
+            gains=theta_k,
+            prediction_error=prediction_error,
+            tracking_error=tracking_error,
+            dynamics_fitness=dyn_state.best_fitness,
+            control_fitness=ctrl_state.best_fitness,
+        )
+        return new_state, action, info
+
+    # -------------------------------------------------------------- printing
+    def model_equations(self, state: LearnerState) -> str:
+        """The learned model as physics, with intervals and identifiability, and the gain
+        matrix with named rows and columns."""
+        est = self.estimates(state)
+        return (
+            self.model.equations(est.value, est.low, est.high, est.identifiable)
+            + "\n"
+            + self.policy.equations(state.control.best)
+        )
+
+
+class OnlineLearner(eqx.Module):
+    """The learner as a rover runs it: raw pose measurements in, actions out, once per
+    control period, from ordinary Python. Holds the estimator settings; the estimator
+    and observation code are the closed loop's, so the numbers are the batch numbers.
+
+    ``init(key, measurement) -> state`` and
+    ``step(state, measurement, time) -> (state, action, info)``; call ``step`` through
+    ``equinox.filter_jit`` (or :meth:`compiled_step`).
+    """
+
+    learner: Learner
+    scenario: Scenario
+
+    def init(self, key: Key, measurement):
+        key_controller, _ = jax.random.split(key)
+        est = sensing.init(self.scenario.estimator, measurement)
+        obs = self._observe(est.mean)
+        return (est, self.learner.init(key_controller, obs))
+
+    def _observe(self, estimate):
+        sc = self.scenario
+        return observe(
+            sc.track,
+            estimate,
+            sc.desired_speed,
+            sc.look_ahead,
+            sc.terrain.slope,
+            sc.vehicle.cg_to_rear,
+        )
+
+    def step(self, state, measurement, time):
+        est, learner_state = state
+        est = jax.lax.cond(
+            time == 0,
+            lambda: est,
+            lambda: sensing.update(self.scenario.estimator, est, measurement, self.scenario.dt),
+        )
+        learner_state, action, info = self.learner.step(
+            learner_state, self._observe(est.mean), time
+        )
+        return (est, learner_state), self.scenario.vehicle.clip_action(action), info

@@ -1,0 +1,84 @@
+"""Dynamics model structures ``f(theta_d, s, a)`` for the dynamics population (Eqs. 1, 3).
+
+A model structure is data: an ``equinox.Module`` with
+
+* ``names``, ``units``, ``lower``, ``upper`` - one entry per coefficient of ``theta_d``;
+* ``predict(theta, state, action, context) -> next_state`` over one control period;
+* ``equations(theta, low, high, identifiable) -> str`` - the model printed as physics.
+
+The GA, the fitness and the identifiability analysis only use this interface, so a user
+can learn another structure (more friction terms, a polynomial correction as the paper's
+Section VI suggests) without touching them. :class:`FrictionModel` is the paper's:
+``theta_d = [mu_s, mu_w]`` in the Appendix model (Eq. 21 at every contact).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .._types import Action, State
+from ..dynamics import MoreauStepper, Physics, Terrain, Vehicle
+
+
+class ModelContext(eqx.Module):
+    """What the model knows besides its coefficients: the vehicle's geometry and mass,
+    gravity, the slope it is told (Eq. 16's estimated ``delta``), the control period and
+    its own numerics."""
+
+    vehicle: Vehicle
+    gravity: Float[Array, ""] | float
+    slope: Float[Array, ""] | float
+    dt: Float[Array, ""] | float
+    stepper: MoreauStepper
+
+
+def _interval(value, low, high, identifiable):
+    flag = "" if identifiable else "  [not identifiable from this drive]"
+    return f"{value:.4g}, 95% CI [{low:.4g}, {high:.4g}]{flag}"
+
+
+class FrictionModel(eqx.Module):
+    """The paper's model structure: Appendix dynamics with unknown ``mu_s`` and ``mu_w``.
+
+    Attributes
+    ----------
+    lower, upper : coefficient bounds; wide by default (``[0, 20]``), not encoding the
+        true values.
+    """
+
+    lower: Float[Array, 2] = eqx.field(default_factory=lambda: jnp.array([0.0, 0.0]))
+    upper: Float[Array, 2] = eqx.field(default_factory=lambda: jnp.array([20.0, 20.0]))
+    names: tuple[str, ...] = eqx.field(static=True, default=("mu_s", "mu_w"))
+    units: tuple[str, ...] = eqx.field(static=True, default=("[N s/m | -]", "[N s/m | -]"))
+
+    def predict(self, theta, state: State, action: Action, context: ModelContext) -> State:
+        """One control period of the Appendix model with ``mu_s, mu_w = theta``.
+
+        The model's terrain is uniform, so the prediction is translation invariant: it
+        is computed from the origin and shifted back, which keeps float32 rounding of
+        the position far below the measurement noise."""
+        terrain = Terrain(slope=context.slope, mu_s=theta[0], mu_w=theta[1])
+        physics = Physics(vehicle=context.vehicle, terrain=terrain, gravity=context.gravity)
+        origin = state.at[:2].set(0.0)
+        moved = context.stepper.step(physics, origin, action, 0.0, context.dt)[0]
+        return moved.at[:2].add(state[:2])
+
+    def equations(self, theta, low, high, identifiable) -> str:
+        mu_s, mu_w = (float(t) for t in theta)
+        lines = [
+            "Learned wheel-terrain friction (Appendix Eq. 21 at each contact; dV: slip velocity"
+            " [m/s], F_N: wheel normal load [N]):",
+            f"  F_longitudinal = -{mu_w:.4g} (dV + F_N sign dV)   along b1 (rear) and w1 (front)",
+            f"  F_lateral      = -{mu_s:.4g} (dV + F_N sign dV)   along b2 (rear) and w2 (front)",
+        ]
+        for i, name in enumerate(self.names):
+            lines.append(
+                f"  {name} = "
+                + _interval(float(theta[i]), float(low[i]), float(high[i]), bool(identifiable[i]))
+            )
+        lines.append(
+            "  units: each mu is a viscous coefficient [N s/m] and a Coulomb coefficient [-]"
+        )
+        return "\n".join(lines)

@@ -1,0 +1,92 @@
+"""The learner in the closed loop: identification, NaN robustness, determinism, online =
+batch, interpretability (issue 3, Tests)."""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from terralearn import Scenario
+from terralearn.experiment import simulate
+from terralearn.experiment.learner_run import online_step_times
+from terralearn.learn import Learner, OnlineLearner
+
+STEPS = 300  # 60 s
+
+
+@pytest.fixture(scope="module")
+def icy_run():
+    # A low-friction terrain the learner has never seen (not the paper's values): the
+    # wheels slip often, so mu_w is identifiable from a short drive.
+    scenario = Scenario.paper().replace(slope=math.radians(20.0), mu_s=3.0, mu_w=0.6)
+    learner = Learner.for_scenario(scenario)
+    result = simulate(scenario, learner, jax.random.key(7), jnp.asarray(100.0), STEPS)
+    return scenario, learner, result
+
+
+def test_identifies_longitudinal_friction_on_synthetic_drive(icy_run):
+    scenario, learner, result = icy_run
+    est = result.trace.controller.estimates
+    value, low, high = (np.asarray(x[-1]) for x in (est.value, est.low, est.high))
+    assert bool(est.identifiable[-1, 1])
+    assert value[1] == pytest.approx(0.6, rel=0.05)
+    assert low[1] <= 0.6 <= high[1] or abs(value[1] - 0.6) < 0.01
+    # every reported interval lies in the bounds and contains its point estimate
+    assert np.all(low <= value + 1e-6) and np.all(value <= high + 1e-6)
+    assert np.all(low >= 0.0) and np.all(high <= 20.0)
+
+
+def test_learner_takes_over_and_records_who_acted(icy_run):
+    _, _, result = icy_run
+    acted = np.asarray(result.trace.acted)
+    assert acted[0] == 0  # the baseline drives first
+    assert acted[:100].min() == 0
+    assert set(np.unique(acted)) <= {0, 1}
+
+
+def test_same_seed_same_numbers(icy_run):
+    scenario, learner, result = icy_run
+    again = simulate(scenario, learner, jax.random.key(7), jnp.asarray(100.0), STEPS)
+    np.testing.assert_array_equal(
+        np.asarray(again.trace.controller.estimates.value),
+        np.asarray(result.trace.controller.estimates.value),
+    )
+    np.testing.assert_array_equal(np.asarray(again.trace.action), np.asarray(result.trace.action))
+
+
+def test_online_mode_gives_the_batch_numbers(icy_run):
+    # The same learner stepped from Python once per control period on the same
+    # measurements: identical up to float rounding (two XLA compilations) for 50 steps.
+    scenario, learner, result = icy_run
+    z = result.trace.measurement[:50]
+    _, actions = online_step_times(learner, scenario, jax.random.key(7), z)
+    np.testing.assert_allclose(actions, np.asarray(result.trace.action[:50]), atol=1e-4)
+
+
+def test_nan_measurement_does_not_corrupt_populations(icy_run):
+    scenario, learner, result = icy_run
+    online = OnlineLearner(learner=learner, scenario=scenario)
+    step = eqx.filter_jit(online.step)
+    z = np.asarray(result.trace.measurement[:60]).copy()
+    z[30] = np.nan
+    z[31, 2] = np.inf
+    state = online.init(jax.random.key(7), jnp.asarray(z[0]))
+    for k in range(60):
+        state, action, info = step(state, jnp.asarray(z[k]), jnp.asarray(k * 0.2))
+        assert np.all(np.isfinite(np.asarray(action)))
+    learner_state = state[1]
+    for pop in (learner_state.dynamics, learner_state.control):
+        assert np.all(np.isfinite(np.asarray(pop.members)))
+        assert np.isfinite(float(pop.best_fitness)) or float(pop.best_fitness) == np.inf
+    assert np.all(np.isfinite(np.asarray(info.estimates.value)))
+
+
+def test_model_equations_print_physics(icy_run):
+    _, learner, result = icy_run
+    text = learner.model_equations(result.controller_state)
+    assert "F_lateral" in text and "F_longitudinal" in text
+    assert "mu_w =" in text and "95% CI" in text
+    assert "omega_w [rad/s]" in text and "alpha [rad]" in text

@@ -1,0 +1,72 @@
+"""GA operators and one population on hand-built data (issue 3, Tests)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from terralearn.learn import Population, inverse_model
+from terralearn.learn import operators as ops
+
+
+def test_selection_favours_rank():
+    order = jnp.array([5, 2, 7, 0, 1, 3, 4, 6])  # population indices, fittest first
+    pairs = ops.select_parents(jax.random.key(0), order, 20000, width=1.0)
+    counts = np.bincount(np.asarray(pairs).ravel(), minlength=8)
+    by_rank = counts[np.asarray(order)]
+    assert np.all(np.diff(by_rank[:4]) < 0)  # strictly fewer picks down the ranking
+    expected = np.asarray(ops.gaussian_rank_weights(8, 1.0)) * 40000
+    np.testing.assert_allclose(by_rank[:3], expected[:3], rtol=0.05)
+
+
+def test_nan_fitness_never_ranks_first():
+    fitness = jnp.array([jnp.nan, 3.0, jnp.inf, 1.0])
+    assert int(ops.rank(fitness)[0]) == 3
+    pop = Population(lower=jnp.zeros(2), upper=jnp.ones(2), size=4, elite=1)
+    state = pop.init(jax.random.key(0))
+    told = pop.tell(state, jnp.array([jnp.nan, jnp.nan, jnp.nan, 2.0]))
+    np.testing.assert_array_equal(np.asarray(told.best), np.asarray(state.members[3]))
+    assert float(told.best_fitness) == 2.0
+
+
+def test_elitism_keeps_the_top_members_unchanged():
+    pop = Population(lower=jnp.zeros(3), upper=jnp.full(3, 10.0), size=8, elite=3, injected=1)
+    state = pop.init(jax.random.key(1))
+    fitness = jnp.array([5.0, 0.1, 7.0, 0.3, 9.0, 0.2, 8.0, 6.0])
+    state = pop.tell(state, fitness)
+    injected = jnp.array([[1.0, 2.0, 3.0]])
+    nxt = pop.ask(jax.random.key(2), state, injected)
+    top = np.asarray(state.members)[[1, 5, 3]]
+    np.testing.assert_array_equal(np.asarray(nxt.members[:3]), top)
+    np.testing.assert_array_equal(np.asarray(nxt.members[-1]), [1.0, 2.0, 3.0])
+    assert nxt.members.shape == (8, 3)
+
+
+def test_crossover_and_mutation_respect_bounds():
+    lower, upper = jnp.array([0.0, -1.0]), jnp.array([1.0, 5.0])
+    keys = jax.random.split(jax.random.key(3), 2000)
+    a = jax.vmap(ops.uniform_member, (0, None, None))(keys, lower, upper)
+    b = jax.vmap(ops.uniform_member, (0, None, None))(keys[::-1], lower, upper)
+    child = jax.vmap(ops.crossover, (0, 0, 0, None))(keys, a, b, 1.0)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    assert np.all((np.asarray(child) >= lo - 1e-6) & (np.asarray(child) <= hi + 1e-6))
+    mutated = jax.vmap(ops.mutate, (0, 0, None, None, None))(
+        keys, child, jnp.array([3.0, 3.0]), lower, upper
+    )
+    m = np.asarray(mutated)
+    assert np.all((m >= np.asarray(lower)) & (m <= np.asarray(upper)))
+    assert np.std(m - np.asarray(child)) > 0.1  # it really mutated
+    # crossover rate 0 copies the first parent
+    same = jax.vmap(ops.crossover, (0, 0, 0, None))(keys, a, b, 0.0)
+    np.testing.assert_array_equal(np.asarray(same), np.asarray(a))
+
+
+def test_inverse_model_recovers_a_known_linear_policy():
+    rng = np.random.default_rng(0)
+    K = np.array([[1.2, -0.3, 0.5], [0.1, 7.0, 3.8]])
+    X = np.column_stack([rng.normal(0, 0.3, 20), rng.normal(0, 0.1, 20), np.full(20, 0.52)])
+    A = X @ K.T
+    valid = np.ones(20, bool)
+    valid[:3] = False  # rows not yet observed are ignored
+    A[:3] = 99.0
+    K_hat = np.asarray(inverse_model(jnp.asarray(X), jnp.asarray(A), jnp.asarray(valid)))
+    np.testing.assert_allclose(K_hat, K, atol=1e-3)
