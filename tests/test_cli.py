@@ -40,3 +40,27 @@ def test_run_json_keys():
         assert key in out
     assert out["controller"] == "baseline" and out["seed"] == 2 and out["laps"] == 1
     assert out["J_tot"] == pytest.approx(out["J_r"] + out["J_v"], rel=1e-6)
+
+
+def test_run_ga_json_keys():
+    proc = _run("run", "--controller", "ga", "--laps", "1", "--json")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    for key in (
+        "mu_s_hat",
+        "mu_w_hat",
+        "mu_s_ci",
+        "mu_w_ci",
+        "mu_s_identifiable",
+        "mu_w_identifiable",
+        "T_c_dynamics",
+        "T_c_control",
+        "switch_time_s",
+        "step_ms_p50",
+        "step_ms_p99",
+        "K",
+    ):
+        assert key in out
+    assert len(out["mu_w_ci"]) == 2 and out["mu_w_ci"][0] <= out["mu_w_hat"] <= out["mu_w_ci"][1]
+    assert len(out["K"]) == 2 and len(out["K"][0]) == 3
+    assert out["step_ms_p50"] > 0 and out["laps"] == 1

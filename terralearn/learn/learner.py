@@ -111,6 +111,18 @@ class LearnerConfig(eqx.Module):
     evidence_forgetting: float = 0.995
     evidence_weight: float = 1.0
 
+    @classmethod
+    def paper(cls) -> LearnerConfig:
+        """Table 2 as printed, with the paper's fitness (Eq. 4 from the estimate one step
+        back, Eq. 7 from the current state only) and a single injected dynamics member."""
+        return cls(
+            fitness="paper",
+            dynamics_horizon=1,
+            control_horizon=2,
+            control_starts=1,
+            inject_estimate=False,
+        )
+
 
 class Estimates(eqx.Module):
     """What the data so far say about each coefficient."""

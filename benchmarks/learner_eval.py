@@ -1,0 +1,104 @@
+"""Learner accuracy over seeds and terrains (issue 3, "What it must achieve").
+
+Run: ``python -m benchmarks.learner_eval [--seeds N] [--laps L] [--terrains paper,icy,...]``.
+
+For every terrain, N seeds run as one vmapped batch of closed loops (baseline and
+learner from the same starts and noise draws). Reported per terrain: mu_w within 5% of
+the truth from 60 s on (fraction of seeds), 95% interval coverage of both coefficients
+at 60 s and at the end, identifiability flags, first switch time, and J_tot of the
+learner over the baseline's on the same seeds (both over [0, T_f]).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from terralearn import Scenario
+from terralearn.experiment import default_steps, simulate
+from terralearn.experiment.run import baseline_controller
+from terralearn.learn import Learner, LearnerConfig
+
+TERRAINS = {
+    "paper": dict(slope=30.0, mu_s=5.0, mu_w=1.0),
+    "icy": dict(slope=20.0, mu_s=3.0, mu_w=0.6),
+    "steep": dict(slope=40.0, mu_s=6.0, mu_w=1.5),
+    "slick": dict(slope=15.0, mu_s=2.0, mu_w=0.4),
+}
+
+
+def evaluate(name, terrain, seeds, laps, config):
+    scenario = Scenario.paper().replace(
+        slope=math.radians(terrain["slope"]), mu_s=terrain["mu_s"], mu_w=terrain["mu_w"]
+    )
+    truth = np.array([terrain["mu_s"], terrain["mu_w"]])
+    learner = Learner.for_scenario(scenario, config)
+    steps = default_steps(scenario, laps)
+    keys = jax.random.split(jax.random.key(0), seeds)
+    laps_arr = jnp.asarray(float(laps))
+    run = jax.jit(jax.vmap(lambda k: simulate(scenario, learner, k, laps_arr, steps)))
+    base = jax.jit(
+        jax.vmap(lambda k: simulate(scenario, baseline_controller(), k, laps_arr, steps))
+    )
+    res, ref = run(keys), base(keys)
+    est = res.trace.controller.estimates
+    value, low, high = (np.asarray(x) for x in (est.value, est.low, est.high))
+    ident = np.asarray(est.identifiable)
+    active = np.asarray(res.trace.active)
+    k60 = int(round(60.0 / float(scenario.dt)))
+    rows = {}
+    within, cover60, cover_end, id_end, switch = [], [], [], [], []
+    for s in range(seeds):
+        n = int(active[s].sum())
+        rel = np.abs(value[s, k60:n, 1] - truth[1]) / truth[1]
+        within.append(bool(np.all(rel <= 0.05)))
+        cover60.append((low[s, k60] <= truth) & (truth <= high[s, k60]))
+        cover_end.append((low[s, n - 1] <= truth) & (truth <= high[s, n - 1]))
+        id_end.append(ident[s, n - 1])
+        acted = np.asarray(res.trace.acted[s, :n])
+        switch.append(
+            float(np.flatnonzero(acted == 1)[0]) * float(scenario.dt) if acted.any() else np.nan
+        )
+    cover60, cover_end, id_end = np.array(cover60), np.array(cover_end), np.array(id_end)
+    ratio = np.asarray(res.metrics.J_tot) / np.asarray(ref.metrics.J_tot)
+    rows["mu_w within 5% from 60 s on"] = f"{np.mean(within):.0%}"
+    rows["95% CI coverage mu_s, mu_w at 60 s"] = (
+        f"{cover60[:, 0].mean():.0%}, {cover60[:, 1].mean():.0%}"
+    )
+    rows["95% CI coverage mu_s, mu_w at end"] = (
+        f"{cover_end[:, 0].mean():.0%}, {cover_end[:, 1].mean():.0%}"
+    )
+    rows["identifiable at end mu_s, mu_w"] = f"{id_end[:, 0].mean():.0%}, {id_end[:, 1].mean():.0%}"
+    rows["first switch [s] median (max)"] = f"{np.nanmedian(switch):.1f} ({np.nanmax(switch):.1f})"
+    rows["laps completed (min)"] = f"{int(np.min(np.asarray(res.metrics.laps)))}"
+    rows["J_tot learner / baseline, median (max)"] = f"{np.median(ratio):.2f} ({np.max(ratio):.2f})"
+    rows["J_tot learner, baseline (means)"] = (
+        f"{np.mean(np.asarray(res.metrics.J_tot)):.1f}, {np.mean(np.asarray(ref.metrics.J_tot)):.1f}"
+    )
+    return rows
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--laps", type=int, default=3)
+    parser.add_argument("--terrains", default="paper,icy,steep,slick")
+    parser.add_argument("--paper-mode", action="store_true", help="LearnerConfig.paper()")
+    args = parser.parse_args(argv)
+    config = LearnerConfig.paper() if args.paper_mode else LearnerConfig()
+    names = args.terrains.split(",")
+    table = {name: evaluate(name, TERRAINS[name], args.seeds, args.laps, config) for name in names}
+    keys = list(next(iter(table.values())))
+    print(f"{args.seeds} seeds, {args.laps} laps, {'paper mode' if args.paper_mode else 'default'}")
+    print("| | " + " | ".join(f"{n} {TERRAINS[n]}" for n in names) + " |")
+    print("|---" * (len(names) + 1) + "|")
+    for k in keys:
+        print(f"| {k} | " + " | ".join(table[n][k] for n in names) + " |")
+
+
+if __name__ == "__main__":
+    main()
