@@ -12,6 +12,8 @@ learner over the baseline's on the same seeds (both over [0, T_f]).
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import math
 
 import jax
@@ -20,6 +22,7 @@ import numpy as np
 
 from terralearn import Scenario
 from terralearn.experiment import default_steps, simulate
+from terralearn.experiment.convergence import control_convergence_time
 from terralearn.experiment.run import baseline_controller
 from terralearn.learn import Learner, LearnerConfig
 
@@ -51,7 +54,8 @@ def evaluate(name, terrain, seeds, laps, config):
     active = np.asarray(res.trace.active)
     k60 = int(round(60.0 / float(scenario.dt)))
     rows = {}
-    within, cover60, cover_end, id_end, switch = [], [], [], [], []
+    within, cover60, cover_end, id_end, switch, j_tc, t_cs = [], [], [], [], [], [], []
+    dt = float(scenario.dt)
     for s in range(seeds):
         n = int(active[s].sum())
         rel = np.abs(value[s, k60:n, 1] - truth[1]) / truth[1]
@@ -60,6 +64,13 @@ def evaluate(name, terrain, seeds, laps, config):
         cover_end.append((low[s, n - 1] <= truth) & (truth <= high[s, n - 1]))
         id_end.append(ident[s, n - 1])
         acted = np.asarray(res.trace.acted[s, :n])
+        times = np.asarray(res.trace.time[s, :n])
+        dist = np.asarray(res.trace.distance[s, :n])
+        t_c = control_convergence_time(times, acted, dist)
+        t_cs.append(t_c)
+        window = times >= (t_c if np.isfinite(t_c) else 0.0)
+        speed = np.asarray(res.trace.speed_error[s, :n])
+        j_tc.append((np.abs(dist[window]).sum() + np.abs(speed[window]).sum()) * dt)
         switch.append(
             float(np.flatnonzero(acted == 1)[0]) * float(scenario.dt) if acted.any() else np.nan
         )
@@ -76,6 +87,11 @@ def evaluate(name, terrain, seeds, laps, config):
     rows["first switch [s] median (max)"] = f"{np.nanmedian(switch):.1f} ({np.nanmax(switch):.1f})"
     rows["laps completed (min)"] = f"{int(np.min(np.asarray(res.metrics.laps)))}"
     rows["J_tot learner / baseline, median (max)"] = f"{np.median(ratio):.2f} ({np.max(ratio):.2f})"
+    ratio_tc = np.array(j_tc) / np.asarray(ref.metrics.J_tot)
+    rows["T_c control [s] median (max)"] = f"{np.nanmedian(t_cs):.1f} ({np.nanmax(t_cs):.1f})"
+    rows["J_tot learner [T_c, T_f] / baseline, median (max)"] = (
+        f"{np.median(ratio_tc):.2f} ({np.max(ratio_tc):.2f})"
+    )
     rows["J_tot learner, baseline (means)"] = (
         f"{np.mean(np.asarray(res.metrics.J_tot)):.1f}, {np.mean(np.asarray(ref.metrics.J_tot)):.1f}"
     )
@@ -88,8 +104,10 @@ def main(argv=None):
     parser.add_argument("--laps", type=int, default=3)
     parser.add_argument("--terrains", default="paper,icy,steep,slick")
     parser.add_argument("--paper-mode", action="store_true", help="LearnerConfig.paper()")
+    parser.add_argument("--set", default="{}", help="JSON of LearnerConfig overrides")
     args = parser.parse_args(argv)
     config = LearnerConfig.paper() if args.paper_mode else LearnerConfig()
+    config = dataclasses.replace(config, **json.loads(args.set))
     names = args.terrains.split(",")
     table = {name: evaluate(name, TERRAINS[name], args.seeds, args.laps, config) for name in names}
     keys = list(next(iter(table.values())))

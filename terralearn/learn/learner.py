@@ -52,7 +52,8 @@ class LearnerConfig(eqx.Module):
     dynamics_size, control_size : population sizes (Table 2: 8, 8).
     elite : ``C_f`` survivors (Table 2: 3). crossover_rate: ``C_r`` (0.67).
     dynamics_horizon : ``m``, steps propagated for Eq. 4 in the paper mode (1).
-    control_horizon : ``n``, steps rolled ahead for Eq. 7 (2).
+    control_horizon : ``n``, steps rolled ahead for Eq. 7 (Table 2: 2; default 5, which
+        tracks better, see ``docs/learner.md``; :meth:`paper` keeps 2).
     fitness : ``"window"`` (evidence over the last ``window`` transitions, default) or
         ``"paper"`` (Eq. 4 literally, from the estimate ``m`` steps back).
     window : ``W`` transitions in the window fitness.
@@ -66,11 +67,15 @@ class LearnerConfig(eqx.Module):
     switch_prediction_error, switch_tracking_error : the learned policy takes over when
         both smoothed errors are below these [m].
     fallback_prediction_error, fallback_distance : the baseline takes back control when
-        the smoothed prediction error or the smoothed true-track distance estimate
+        the smoothed prediction error or the current estimated distance to the track
         exceed these [m].
     min_learning_time : no switch before this much driving [s].
     identifiable_rel_width : a coefficient is identifiable when its 95% interval's
         half-width is at most this fraction of its value.
+    evidence_forgetting : per-step forgetting factor of the accumulated evidence (0.995:
+        a memory of about 40 s), so that early linearisations far from the truth fade.
+    evidence_weight : weight of the accumulated evidence (its Gauss-Newton quadratic)
+        beside the window errors in the window fitness.
     generations_per_step : GA generations per control period.
     control_substeps : substeps of the model's stepper inside the control fitness (the
         tracking error over ``n`` periods needs far less resolution than the friction
@@ -84,7 +89,7 @@ class LearnerConfig(eqx.Module):
     elite: int = eqx.field(static=True, default=3)
     crossover_rate: float = 0.67
     dynamics_horizon: int = eqx.field(static=True, default=1)
-    control_horizon: int = eqx.field(static=True, default=2)
+    control_horizon: int = eqx.field(static=True, default=5)
     fitness: str = eqx.field(static=True, default="window")
     window: int = eqx.field(static=True, default=4)
     inverse_window: int = eqx.field(static=True, default=20)
@@ -105,7 +110,7 @@ class LearnerConfig(eqx.Module):
     switch_prediction_error: float = 2e-3
     switch_tracking_error: float = 0.05
     fallback_prediction_error: float = 1e-2
-    fallback_distance: float = 0.3
+    fallback_distance: float = 0.15
     min_learning_time: float = 20.0
     identifiable_rel_width: float = 0.05
     evidence_forgetting: float = 0.995
@@ -539,7 +544,7 @@ class Learner(eqx.Module):
         ready = (time >= c.min_learning_time) & (prediction_error < c.switch_prediction_error)
         ready &= tracking_error < c.switch_tracking_error
         fallback = (prediction_error > c.fallback_prediction_error) | (
-            distance_error > c.fallback_distance
+            jnp.abs(observation.distance) > c.fallback_distance
         )
         active = jnp.where(state.learned_active, ~fallback, ready & ~fallback)
         learned_action = self.policy.action(theta_k, obs_learner)
