@@ -22,7 +22,7 @@ from terralearn.experiment import run_baseline
 from terralearn.experiment.learner_run import online_step_times
 from terralearn.learn import Learner, LearnerConfig
 
-from .bench_sim import _machine
+from .bench_sim import _machine, emit
 
 
 def _row(name, config, scenario, measurements):
@@ -66,11 +66,7 @@ def main(argv=None):
         lines.append(_row(f"control horizon n = {horizon}", cfg, scenario, z))
     lines.append("")
     lines.append("Paper (Table 5, MATLAB on a Xeon desktop): 330 +- 123 ms per step.")
-    text = "\n".join(lines)
-    print(text)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(text + "\n")
+    emit(lines, args.out)
 
 
 if __name__ == "__main__":

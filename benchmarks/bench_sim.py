@@ -110,10 +110,15 @@ def main(argv=None):
         f" s simulated), compile {c:.2f} s, run median {med:.3f} s (p10 {p10:.3f}, p90 {p90:.3f});"
         f" {med / n * 1e6:.0f} us per control step, i.e. {2500 * med / n:.2f} s per 2,500 steps.",
     ]
+    emit(lines, args.out)
+
+
+def emit(lines, out=None):
+    """Print the report and, with ``out``, write it to that file."""
     text = "\n".join(lines)
     print(text)
-    if args.out:
-        with open(args.out, "w") as f:
+    if out:
+        with open(out, "w") as f:
             f.write(text + "\n")
 
 

@@ -93,7 +93,8 @@ def evaluate(name, terrain, seeds, laps, config):
         f"{np.median(ratio_tc):.2f} ({np.max(ratio_tc):.2f})"
     )
     rows["J_tot learner, baseline (means)"] = (
-        f"{np.mean(np.asarray(res.metrics.J_tot)):.1f}, {np.mean(np.asarray(ref.metrics.J_tot)):.1f}"
+        f"{np.mean(np.asarray(res.metrics.J_tot)):.1f}, "
+        f"{np.mean(np.asarray(ref.metrics.J_tot)):.1f}"
     )
     return rows
 

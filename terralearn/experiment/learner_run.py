@@ -22,7 +22,10 @@ def online_step_times(learner: Learner, scenario: Scenario, key, measurements) -
     online = OnlineLearner(learner=learner, scenario=scenario)
     step = eqx.filter_jit(online.step)
     state = online.init(key, measurements[0])
-    jax.block_until_ready(step(state, measurements[0], jnp.asarray(0.0)))  # compile
+    # compile: the state returned by a step can differ from init's in weak types, so two
+    # warm-up calls compile both signatures before anything is timed
+    warm, _, _ = step(state, measurements[0], jnp.asarray(0.0))
+    jax.block_until_ready(step(warm, measurements[0], jnp.asarray(0.2)))
     times, actions = [], []
     for k, z in enumerate(measurements):
         start = time.perf_counter()

@@ -76,7 +76,6 @@ class LearnerConfig(eqx.Module):
         a memory of about 40 s), so that early linearisations far from the truth fade.
     evidence_weight : weight of the accumulated evidence (its Gauss-Newton quadratic)
         beside the window errors in the window fitness.
-    generations_per_step : GA generations per control period.
     control_substeps : substeps of the model's stepper inside the control fitness (the
         tracking error over ``n`` periods needs far less resolution than the friction
         identification).
@@ -94,7 +93,6 @@ class LearnerConfig(eqx.Module):
     window: int = eqx.field(static=True, default=4)
     inverse_window: int = eqx.field(static=True, default=20)
     inject_estimate: bool = eqx.field(static=True, default=True)
-    generations_per_step: int = eqx.field(static=True, default=1)
     control_substeps: int = eqx.field(static=True, default=20)
     control_starts: int = eqx.field(static=True, default=4)
     state_weights: Float[Array, 6] = eqx.field(
@@ -149,14 +147,13 @@ class LearnerState(eqx.Module):
     actions: Float[Array, "H 2"]  # applied actions (after actuator limits)
     features: Float[Array, "H F"]  # policy features at each step
     valid: Bool[Array, " H"]
-    estimates: Float[Array, "H 6"]  # the estimator's full states (paper-mode fitness)
+    estimate_history: Float[Array, "H 6"]  # the estimator's full states
     information: Float[Array, "C D D"]  # per pose component: sum J^T J
     gradient: Float[Array, "C D"]  # per pose component: sum J^T (J theta0 - r0)
     residual_ss: Float[Array, " C"]
     residual_count: Float[Array, ""]
     prediction_error: Float[Array, ""]  # smoothed one-step position error [m]
     tracking_error: Float[Array, ""]  # smoothed predicted tracking error [m]
-    distance_error: Float[Array, ""]  # smoothed |distance to track| of the estimate [m]
     learned_active: Bool[Array, ""]
     first_switch_time: Float[Array, ""]
     switches: Int[Array, ""]
@@ -166,9 +163,8 @@ class LearnerState(eqx.Module):
 class LearnerInfo(eqx.Module):
     """Per-step output for the trace."""
 
-    ga_best: Float[Array, " D"]
     acted: Int[Array, ""]
-    model_best: Float[Array, " D"]
+    model_best: Float[Array, " D"]  # the GA's best dynamics member this step
     estimates: Estimates
     gains: Float[Array, " G"]
     prediction_error: Float[Array, ""]
@@ -279,14 +275,13 @@ class Learner(eqx.Module):
             actions=jnp.zeros((H, 2)),
             features=jnp.zeros((H, features.shape[0])),
             valid=jnp.zeros((H,), bool),
-            estimates=jnp.zeros((H, 6)),
+            estimate_history=jnp.zeros((H, 6)),
             information=jnp.zeros((3, D, D)),
             gradient=jnp.zeros((3, D)),
             residual_ss=jnp.zeros((3,)),
             residual_count=zero,
             prediction_error=jnp.asarray(jnp.inf),
             tracking_error=jnp.asarray(jnp.inf),
-            distance_error=zero,
             learned_active=jnp.zeros((), bool),
             first_switch_time=jnp.asarray(jnp.nan),
             switches=jnp.zeros((), jnp.int32),
@@ -353,7 +348,7 @@ class Learner(eqx.Module):
         poses = _shift(state.poses, pose)
         velocities = _shift(state.velocities, estimate[jnp.array([2, 3, 5])])
         valid = _shift(state.valid, jnp.ones((), bool))
-        history = _shift(state.estimates, estimate)
+        history = _shift(state.estimate_history, estimate)
         # transitions j-1 -> j exist where both ends are valid
         starts = jnp.concatenate(
             [poses[:-1, :2], velocities[:-1, :2], poses[:-1, 2:], velocities[:-1, 2:]], axis=1
@@ -538,7 +533,6 @@ class Learner(eqx.Module):
             jnp.maximum(ctrl_state.best_fitness - jnp.sum(c.gain_weights * theta_k**2), 0.0)
         )
         tracking_error = smooth(state.tracking_error, tracking_now, jnp.isfinite(tracking_now))
-        distance_error = smooth(state.distance_error, jnp.abs(observation.distance), True)
 
         # 4. who acts
         ready = (time >= c.min_learning_time) & (prediction_error < c.switch_prediction_error)
@@ -586,21 +580,19 @@ class Learner(eqx.Module):
             actions=new_actions,
             features=features,
             valid=valid,
-            estimates=history,
+            estimate_history=history,
             information=information,
             gradient=gradient,
             residual_ss=residual_ss,
             residual_count=residual_count,
             prediction_error=prediction_error,
             tracking_error=tracking_error,
-            distance_error=distance_error,
             learned_active=active,
             first_switch_time=first_switch,
             switches=state.switches + switched.astype(jnp.int32),
             steps=state.steps + 1,
         )
         info = LearnerInfo(
-            ga_best=theta_best,
             acted=acted,
             model_best=theta_best,
             estimates=estimates,

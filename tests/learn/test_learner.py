@@ -90,3 +90,30 @@ def test_model_equations_print_physics(icy_run):
     assert "F_lateral" in text and "F_longitudinal" in text
     assert "mu_w =" in text and "95% CI" in text
     assert "omega_w [rad/s]" in text and "alpha [rad]" in text
+
+
+class _MuWOnly(eqx.Module):
+    """A user's own model structure: lateral friction known (5), only mu_w learned."""
+
+    lower: jnp.ndarray = eqx.field(default_factory=lambda: jnp.array([0.0]))
+    upper: jnp.ndarray = eqx.field(default_factory=lambda: jnp.array([20.0]))
+    names: tuple = eqx.field(static=True, default=("mu_w",))
+    units: tuple = eqx.field(static=True, default=("[N s/m | -]",))
+
+    def predict(self, theta, state, action, context):
+        from terralearn.learn import FrictionModel
+
+        return FrictionModel().predict(jnp.array([5.0, theta[0]]), state, action, context)
+
+    def equations(self, theta, low, high, identifiable):
+        return f"mu_w = {float(theta[0]):.4g} [{float(low[0]):.4g}, {float(high[0]):.4g}]"
+
+
+def test_a_user_model_structure_plugs_in_without_touching_the_ga(icy_run):
+    scenario = Scenario.paper()
+    learner = Learner.for_scenario(scenario, model=_MuWOnly())
+    result = simulate(scenario, learner, jax.random.key(1), jnp.asarray(100.0), 150)
+    est = result.trace.controller.estimates
+    assert est.value.shape == (150, 1)
+    assert float(est.value[-1, 0]) == pytest.approx(1.0, rel=0.05)
+    assert "mu_w =" in learner.model_equations(result.controller_state)
