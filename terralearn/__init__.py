@@ -5,6 +5,7 @@ Exploration in an Extreme, Unknown Environment")."""
 from .control import BaselineParams, Observation, baseline_policy, observe
 from .dynamics import MoreauStepper, Patches, Physics, Terrain, Vehicle
 from .experiment import Metrics, PolicyController, Trace, closed_loop, compute_metrics, simulate
+from .learn import Learner, LearnerConfig, OnlineLearner
 from .scenario import Scenario, rollout
 from .sensing import KalmanFilter, SensorNoise
 from .tracks import Track
@@ -14,9 +15,12 @@ __version__ = "0.1.0"
 __all__ = [
     "BaselineParams",
     "KalmanFilter",
+    "Learner",
+    "LearnerConfig",
     "Metrics",
     "MoreauStepper",
     "Observation",
+    "OnlineLearner",
     "Patches",
     "Physics",
     "PolicyController",

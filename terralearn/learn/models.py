@@ -67,11 +67,15 @@ class FrictionModel(eqx.Module):
 
     def equations(self, theta, low, high, identifiable) -> str:
         mu_s, mu_w = (float(t) for t in theta)
+
+        def mark(i):
+            return "" if bool(identifiable[i]) else "   (coefficient not identifiable)"
+
         lines = [
             "Learned wheel-terrain friction (Appendix Eq. 21 at each contact; dV: slip velocity"
             " [m/s], F_N: wheel normal load [N]):",
-            f"  F_longitudinal = -{mu_w:.4g} (dV + F_N sign dV)   along b1 (rear) and w1 (front)",
-            f"  F_lateral      = -{mu_s:.4g} (dV + F_N sign dV)   along b2 (rear) and w2 (front)",
+            f"  F_longitudinal = -{mu_w:.4g} (dV + F_N sign dV)   along b1, w1{mark(1)}",
+            f"  F_lateral      = -{mu_s:.4g} (dV + F_N sign dV)   along b2, w2{mark(0)}",
         ]
         for i, name in enumerate(self.names):
             lines.append(
