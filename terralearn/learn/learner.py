@@ -76,6 +76,8 @@ class LearnerConfig(eqx.Module):
         a memory of about 40 s), so that early linearisations far from the truth fade.
     evidence_weight : weight of the accumulated evidence (its Gauss-Newton quadratic)
         beside the window errors in the window fitness.
+    generations_per_step : GA generations per control period (1, the paper's); further
+        generations re-evaluate both populations on the same data.
     control_substeps : substeps of the model's stepper inside the control fitness (the
         tracking error over ``n`` periods needs far less resolution than the friction
         identification).
@@ -93,6 +95,7 @@ class LearnerConfig(eqx.Module):
     window: int = eqx.field(static=True, default=4)
     inverse_window: int = eqx.field(static=True, default=20)
     inject_estimate: bool = eqx.field(static=True, default=True)
+    generations_per_step: int = eqx.field(static=True, default=1)
     control_substeps: int = eqx.field(static=True, default=20)
     control_starts: int = eqx.field(static=True, default=4)
     state_weights: Float[Array, 6] = eqx.field(
@@ -389,62 +392,77 @@ class Learner(eqx.Module):
             [jnp.zeros((1, D)), jnp.diag(step_size), -jnp.diag(step_size)], axis=0
         )
         n_probe = 2 * D + 1
-        batch_theta = jnp.concatenate([jnp.repeat(members, W, axis=0), probes], axis=0)
-
-        def tile(window, last):
-            return jnp.concatenate(
-                [
-                    jnp.tile(window, (P,) + (1,) * (window.ndim - 1)),
-                    jnp.repeat(last[None], n_probe, 0),
-                ]
-            )
-
         predict = jax.vmap(self.model.predict, (0, 0, 0, None))
         chain_valid = valid[-W - 2 : -2]
-        first_leg = predict(
-            batch_theta,
-            tile(history[-W - 2 : -2], history[-3]),
-            tile(applied_to[-W - 1 : -1], applied_to[-2]),
-            ctx,
-        )
-        second_start = tile(starts[-W:], starts[-1])
-        chain_ok = tile(chain_valid, chain_valid[-1])
-        second_start = jnp.where(
-            chain_ok[:, None] & jnp.all(jnp.isfinite(first_leg), axis=1, keepdims=True),
-            second_start.at[:, jnp.array([2, 3, 5])].set(first_leg[:, jnp.array([2, 3, 5])]),
-            second_start,
-        )
-        predictions = predict(batch_theta, second_start, tile(applied_to[-W:], applied_to[-1]), ctx)
-        window_predictions = predictions[: P * W].reshape(P, W, -1)
-        probe_predictions = predictions[P * W :]
+        variance = self._residual_variance(state)
+        prior = self.estimates(state)
+        information_prior = self._information(state, variance)
 
-        if c.fitness == "paper":
-            m = c.dynamics_horizon
+        def two_leg(thetas, n_members, extra):
+            """Chained predictions for ``n_members`` members on the window and ``extra``
+            rows on the newest transition (``thetas`` holds both, members first)."""
 
-            def paper_fitness(theta):
-                q = fit.paper_dynamics_fitness(
-                    self.model,
-                    ctx,
-                    theta,
-                    history[-1 - m],
-                    applied_to[-m:],
-                    estimate,
-                    c.state_weights,
+            def tile(window, last):
+                return jnp.concatenate(
+                    [
+                        jnp.tile(window, (n_members,) + (1,) * (window.ndim - 1)),
+                        jnp.repeat(last[None], extra, 0),
+                    ]
                 )
-                return jnp.where(jnp.all(valid[-1 - m :]), q, 0.0)
 
-            q = jax.vmap(paper_fitness)(members)
-        else:
+            first_leg = predict(
+                thetas,
+                tile(history[-W - 2 : -2], history[-3]),
+                tile(applied_to[-W - 1 : -1], applied_to[-2]),
+                ctx,
+            )
+            second_start = tile(starts[-W:], starts[-1])
+            chain_ok = tile(chain_valid, chain_valid[-1])
+            second_start = jnp.where(
+                chain_ok[:, None] & jnp.all(jnp.isfinite(first_leg), axis=1, keepdims=True),
+                second_start.at[:, jnp.array([2, 3, 5])].set(first_leg[:, jnp.array([2, 3, 5])]),
+                second_start,
+            )
+            return predict(thetas, second_start, tile(applied_to[-W:], applied_to[-1]), ctx)
+
+        def dynamics_fitness(members, window_predictions):
+            if c.fitness == "paper":
+                m = c.dynamics_horizon
+
+                def paper_fitness(theta):
+                    q = fit.paper_dynamics_fitness(
+                        self.model,
+                        ctx,
+                        theta,
+                        history[-1 - m],
+                        applied_to[-m:],
+                        estimate,
+                        c.state_weights,
+                    )
+                    return jnp.where(jnp.all(valid[-1 - m :]), q, 0.0)
+
+                return jax.vmap(paper_fitness)(members)
             # whitened window errors plus the older evidence as a Gauss-Newton quadratic
             # (the marginalisation of a sliding-window estimator; docs/learner.md)
-            variance = self._residual_variance(state)
             window = jax.vmap(fit.window_dynamics_fitness, (0, None, None, None))(
                 window_predictions, targets[-W:], transition_valid[-W:], 1.0 / variance
             ) * jnp.maximum(jnp.sum(transition_valid[-W:]), 1)
-            prior = self.estimates(state)
-            A = self._information(state, variance)
             delta = members - prior.evidence
-            q = window + c.evidence_weight * jnp.einsum("pd,de,pe->p", delta, A, delta)
+            return window + c.evidence_weight * jnp.einsum(
+                "pd,de,pe->p", delta, information_prior, delta
+            )
+
+        def evaluate_members(members):
+            if c.fitness == "paper":
+                return dynamics_fitness(members, None)
+            preds = two_leg(jnp.repeat(members, W, axis=0), members.shape[0], 0)
+            return dynamics_fitness(members, preds.reshape(members.shape[0], W, -1))
+
+        predictions = two_leg(
+            jnp.concatenate([jnp.repeat(members, W, axis=0), probes], axis=0), P, n_probe
+        )
+        probe_predictions = predictions[P * W :]
+        q = dynamics_fitness(members, predictions[: P * W].reshape(P, W, -1))
         dyn_state = self.dynamics_population.tell(dyn_state, q)
         theta_best = dyn_state.best
 
@@ -570,6 +588,18 @@ class Learner(eqx.Module):
             injected_dyn = jnp.concatenate([injected_dyn, estimates.value[None]], axis=0)
         next_dyn = self.dynamics_population.ask(key_d, dyn_state, injected_dyn)
         next_ctrl = self.control_population.ask(key_c, ctrl_state, injected_control)
+        # further generations on the same data (generations_per_step > 1)
+        for _ in range(c.generations_per_step - 1):
+            key, key_d, key_c, key_r = jax.random.split(key, 4)
+            evaluated = self.dynamics_population.tell(next_dyn, evaluate_members(next_dyn.members))
+            injected_dyn = injected_dyn.at[0].set(
+                operators.uniform_member(key_r, self.model.lower, self.model.upper)
+            )
+            next_dyn = self.dynamics_population.ask(key_d, evaluated, injected_dyn)
+            evaluated = self.control_population.tell(
+                next_ctrl, jax.vmap(control_fitness)(next_ctrl.members)
+            )
+            next_ctrl = self.control_population.ask(key_c, evaluated, injected_control)
 
         new_state = LearnerState(
             key=key,

@@ -117,3 +117,20 @@ def test_a_user_model_structure_plugs_in_without_touching_the_ga(icy_run):
     assert est.value.shape == (150, 1)
     assert float(est.value[-1, 0]) == pytest.approx(1.0, rel=0.05)
     assert "mu_w =" in learner.model_equations(result.controller_state)
+
+
+def test_several_generations_per_control_step():
+    from terralearn.learn import LearnerConfig
+
+    scenario = Scenario.paper()
+    one = Learner.for_scenario(scenario)
+    three = Learner.for_scenario(scenario, LearnerConfig(generations_per_step=3))
+    key, steps = jax.random.key(2), 80
+    r1 = simulate(scenario, one, key, jnp.asarray(100.0), steps)
+    r3 = simulate(scenario, three, key, jnp.asarray(100.0), steps)
+    v1 = np.asarray(r1.trace.controller.estimates.value)
+    v3 = np.asarray(r3.trace.controller.estimates.value)
+    assert np.all(np.isfinite(v3))
+    assert not np.array_equal(v1, v3)  # the extra generations change the search
+    # and it still learns mu_w on the paper scenario within 16 s
+    assert float(v3[-1, 1]) == pytest.approx(1.0, rel=0.05)
