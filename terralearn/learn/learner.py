@@ -375,10 +375,11 @@ class Learner(eqx.Module):
         # Every one-step prediction of this step in two batched model calls: each member on
         # the last W transitions, and the linearisation point with central differences
         # on the newest one (the residual's Jacobian for the evidence). Each prediction
-        # is a two-step chain with a pose reset: from the estimate two steps back to get
-        # the velocities one step back (the estimator's velocities are poor, see
-        # docs/model.md section 7), then from the estimated pose one step back with those
-        # velocities to the current pose, which is compared.
+        # is a two-step chain with pose resets: from the estimated pose two steps back
+        # with the learner's model-based velocities to get the velocities one step back,
+        # then from the estimated pose one step back with those velocities to the current
+        # pose, which is compared. The estimator's velocities are not used: they are poor
+        # (docs/model.md section 7).
         P = self.dynamics_population.size
         dyn_state = state.dynamics
         members = dyn_state.members
@@ -394,6 +395,9 @@ class Learner(eqx.Module):
         n_probe = 2 * D + 1
         predict = jax.vmap(self.model.predict, (0, 0, 0, None))
         chain_valid = valid[-W - 2 : -2]
+        # the chain starts from the estimated poses with the learner's model-based
+        # velocities (each the best model's prediction at its step)
+        chain_starts = history.at[:, jnp.array([2, 3, 5])].set(velocities)
         variance = self._residual_variance(state)
         prior = self.estimates(state)
         information_prior = self._information(state, variance)
@@ -412,7 +416,7 @@ class Learner(eqx.Module):
 
             first_leg = predict(
                 thetas,
-                tile(history[-W - 2 : -2], history[-3]),
+                tile(chain_starts[-W - 2 : -2], chain_starts[-3]),
                 tile(applied_to[-W - 1 : -1], applied_to[-2]),
                 ctx,
             )
