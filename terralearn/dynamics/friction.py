@@ -24,17 +24,6 @@ bound means slipping against the full Coulomb force.
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jaxtyping import Array, Float
-
-from .._types import Contacts
-
-
-def friction_force(mu: Contacts, slip: Contacts, normal: Contacts) -> Contacts:
-    """Eq. 21 evaluated at a known, non-zero slip velocity: ``-mu (w + F_N sign(w))`` [N].
-
-    At ``w = 0`` this returns 0; the stick force is found by :func:`solve_box_qp`.
-    """
-    return -mu * (slip + normal * jnp.sign(slip))
 
 
 def projected_gauss_seidel(W, w_v, bound, sigma, sweeps: int):
@@ -49,26 +38,3 @@ def projected_gauss_seidel(W, w_v, bound, sigma, sweeps: int):
             residual = w_v[i] + sum(W[i][j] * sigma[j] for j in range(n))
             sigma[i] = jnp.clip(sigma[i] - residual * inv_diag[i], -bound[i], bound[i])
     return sigma
-
-
-def solve_box_qp(
-    W: Float[Array, "4 4"],
-    w_v: Contacts,
-    bound: Contacts,
-    sigma0: Contacts,
-    sweeps: int,
-) -> Contacts:
-    """Projected Gauss-Seidel for ``min 1/2 s^T W s + w_v^T s`` with ``|s_i| <= bound_i``.
-
-    ``W`` is symmetric positive semi-definite with a positive diagonal. The loop is
-    unrolled (``sweeps`` is static), which keeps the compiled step branch-free and fast.
-    """
-    n = W.shape[0]
-    sigma = projected_gauss_seidel(
-        [[W[i, j] for j in range(n)] for i in range(n)],
-        [w_v[i] for i in range(n)],
-        [bound[i] for i in range(n)],
-        [sigma0[i] for i in range(n)],
-        sweeps,
-    )
-    return jnp.stack(sigma)

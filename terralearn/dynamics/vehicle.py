@@ -1,7 +1,8 @@
 """The two-wheel (bicycle) rover of the paper's Appendix on an inclined plane.
 
-Geometry and loads only; the friction law is in :mod:`terralearn.dynamics.friction` and
-the time-stepper in :mod:`terralearn.dynamics.stepper`. Derivation: ``docs/model.md``.
+Parameters and loads; the contact Jacobian, the friction law and the time-stepper are in
+:mod:`terralearn.dynamics.stepper` and :mod:`terralearn.dynamics.friction`. Derivation:
+``docs/model.md`` section 2.
 
 Conventions
 -----------
@@ -21,7 +22,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .._types import Contacts, Scalar
+from .._types import Scalar
 from .terrain import TerrainSample
 
 
@@ -57,11 +58,7 @@ class Vehicle(eqx.Module):
         """``L = a + b`` [m]."""
         return self.cg_to_rear + self.cg_to_front
 
-    def mass_diagonal(self) -> Float[Array, 3]:
-        """Diagonal of the generalised mass matrix for ``u = [vx, vy, omega]``."""
-        return jnp.stack([jnp.asarray(self.mass, float)] * 2 + [jnp.asarray(self.inertia, float)])
-
-    def clip_action(self, action: Float[Array, 2]) -> Float[Array, 2]:
+    def clip_action(self, action: Float[Array, "2"]) -> Float[Array, "2"]:
         """Apply the actuator limits; a non-finite command becomes 0 (steer straight,
         wheels braked), the safe state of the actuators."""
         action = jnp.where(jnp.isfinite(action), action, 0.0)
@@ -71,37 +68,9 @@ class Vehicle(eqx.Module):
         return jnp.clip(action, -limits, limits)
 
 
-def contact_jacobian(vehicle: Vehicle, psi: Scalar, phi: Scalar) -> Float[Array, "4 3"]:
-    """Rows map ``u = [vx, vy, omega]`` to the contact-point velocity components along
-    (rear ``b1``, rear ``b2``, front ``w1``, front ``w2``) [m/s] (Eqs. 25, 29, 27, 31)."""
-    a, b = vehicle.cg_to_rear, vehicle.cg_to_front
-    c, s = jnp.cos(psi), jnp.sin(psi)
-    cw, sw = jnp.cos(psi + phi), jnp.sin(psi + phi)
-    a = jnp.asarray(a, float)
-    b = jnp.asarray(b, float)
-    zero = jnp.zeros_like(c)
-    return jnp.stack(
-        [
-            jnp.stack([c, s, zero]),
-            jnp.stack([-s, c, -a + zero]),
-            jnp.stack([cw, sw, b * jnp.sin(phi)]),
-            jnp.stack([-sw, cw, b * jnp.cos(phi)]),
-        ]
-    )
-
-
-def surface_velocity(vehicle: Vehicle, omega_w: Scalar) -> Contacts:
-    """Velocity of each wheel's rim relative to its hub, along the contact directions:
-    ``r_w omega_w`` along ``b1`` and ``w1``, none laterally [m/s]. The slip velocity of a
-    contact is ``J u - surface_velocity`` (minus ``Delta V`` of Eqs. 25, 27)."""
-    rim = vehicle.wheel_radius * omega_w
-    zero = jnp.zeros_like(rim)
-    return jnp.stack([rim, zero, rim, zero])
-
-
 def normal_loads(
     vehicle: Vehicle, terrain: TerrainSample, gravity: Scalar, psi: Scalar
-) -> Float[Array, 2]:
+) -> Float[Array, "2"]:
     """Normal forces ``|F_pb3|, |F_cb3|`` on the rear and front wheel [N].
 
     Quasi-static pitch balance: the weight component normal to the plane,
@@ -120,21 +89,7 @@ def normal_loads(
     return jnp.stack([weight_normal - front, front])
 
 
-def gravity_force(vehicle: Vehicle, terrain: TerrainSample, gravity: Scalar) -> Float[Array, 3]:
-    """Generalised gravity force on ``u = [vx, vy, omega]``: ``-m g sin(delta)`` along
-    ``y`` (down the slope) [N], no moment about the centre of mass."""
-    down = -vehicle.mass * gravity * jnp.sin(terrain.slope)
-    return jnp.stack([jnp.zeros_like(down), down, jnp.zeros_like(down)])
-
-
-def friction_capacity(terrain: TerrainSample, loads: Float[Array, 2]) -> tuple[Contacts, Contacts]:
-    """Per-contact friction coefficient ``mu`` and Coulomb bound ``mu |F_N|`` [N]."""
-    mu = jnp.stack([terrain.mu_w, terrain.mu_s, terrain.mu_w, terrain.mu_s])
-    normal = jnp.stack([loads[0], loads[0], loads[1], loads[1]])
-    return mu, mu * normal
-
-
-def kinetic_energy(vehicle: Vehicle, state: Float[Array, 6]) -> Scalar:
+def kinetic_energy(vehicle: Vehicle, state: Float[Array, "6"]) -> Scalar:
     """Translational plus yaw kinetic energy [J]."""
     return (
         0.5 * vehicle.mass * (state[2] ** 2 + state[3] ** 2) + 0.5 * vehicle.inertia * state[5] ** 2
@@ -143,10 +98,6 @@ def kinetic_energy(vehicle: Vehicle, state: Float[Array, 6]) -> Scalar:
 
 __all__ = [
     "Vehicle",
-    "contact_jacobian",
-    "friction_capacity",
-    "gravity_force",
     "kinetic_energy",
     "normal_loads",
-    "surface_velocity",
 ]

@@ -14,13 +14,13 @@ from ..sensing import wrap_angle
 from ..tracks import Track, nearest, point_at
 
 
-def pose_error(predicted, target) -> Float[Array, 3]:
+def pose_error(predicted, target) -> Float[Array, "3"]:
     """``target - predicted`` in pose components ``[x, y, psi]``, heading wrapped."""
     e = target[jnp.array([0, 1, 4])] - predicted[jnp.array([0, 1, 4])]
     return e.at[2].set(wrap_angle(e[2]))
 
 
-def state_error(predicted, target) -> Float[Array, 6]:
+def state_error(predicted, target) -> Float[Array, "6"]:
     """``target - predicted`` in all six components, heading wrapped."""
     e = target - predicted
     return e.at[4].set(wrap_angle(e[4]))

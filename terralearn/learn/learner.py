@@ -98,13 +98,13 @@ class LearnerConfig(eqx.Module):
     generations_per_step: int = eqx.field(static=True, default=1)
     control_substeps: int = eqx.field(static=True, default=20)
     control_starts: int = eqx.field(static=True, default=4)
-    state_weights: Float[Array, 6] = eqx.field(
+    state_weights: Float[Array, "6"] = eqx.field(
         default_factory=lambda: jnp.array([1e3, 1e3, 0.0, 0.0, 180.0 / math.pi, 0.0])
     )
-    tracking_weights: Float[Array, 3] = eqx.field(
+    tracking_weights: Float[Array, "3"] = eqx.field(
         default_factory=lambda: jnp.array([1.0, 1.0, 0.01])
     )
-    gain_weights: Float[Array, 6] = eqx.field(
+    gain_weights: Float[Array, "6"] = eqx.field(
         default_factory=lambda: jnp.array([0.0, 1e-7, 0.0, 0.0, 0.0, 1e-7])
     )
     smoothing_time: float = 5.0

@@ -48,8 +48,8 @@ class FrictionModel(eqx.Module):
         true values.
     """
 
-    lower: Float[Array, 2] = eqx.field(default_factory=lambda: jnp.array([0.0, 0.0]))
-    upper: Float[Array, 2] = eqx.field(default_factory=lambda: jnp.array([20.0, 20.0]))
+    lower: Float[Array, "2"] = eqx.field(default_factory=lambda: jnp.array([0.0, 0.0]))
+    upper: Float[Array, "2"] = eqx.field(default_factory=lambda: jnp.array([20.0, 20.0]))
     names: tuple[str, ...] = eqx.field(static=True, default=("mu_s", "mu_w"))
     units: tuple[str, ...] = eqx.field(static=True, default=("[N s/m | -]", "[N s/m | -]"))
 

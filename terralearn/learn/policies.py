@@ -23,8 +23,8 @@ class GainPolicy(eqx.Module):
     lower, upper : gain bounds ``(6,)`` (default +-20 in the units of each entry).
     """
 
-    lower: Float[Array, 6] = eqx.field(default_factory=lambda: jnp.full((6,), -20.0))
-    upper: Float[Array, 6] = eqx.field(default_factory=lambda: jnp.full((6,), 20.0))
+    lower: Float[Array, "6"] = eqx.field(default_factory=lambda: jnp.full((6,), -20.0))
+    upper: Float[Array, "6"] = eqx.field(default_factory=lambda: jnp.full((6,), 20.0))
     rows: tuple[str, ...] = eqx.field(static=True, default=("phi [rad]", "omega_w [rad/s]"))
     columns: tuple[str, ...] = eqx.field(
         static=True, default=("alpha [rad]", "dV [m/s]", "delta [rad]")
@@ -34,16 +34,16 @@ class GainPolicy(eqx.Module):
     def shape(self) -> tuple[int, int]:
         return (len(self.rows), len(self.columns))
 
-    def features(self, observation: Observation) -> Float[Array, 3]:
+    def features(self, observation: Observation) -> Float[Array, "3"]:
         return jnp.stack([observation.alpha, observation.speed_error, observation.slope])
 
     def gains(self, theta) -> Float[Array, "2 3"]:
         return jnp.reshape(theta, self.shape)
 
-    def action(self, theta, observation: Observation) -> Float[Array, 2]:
+    def action(self, theta, observation: Observation) -> Float[Array, "2"]:
         return self.gains(theta) @ self.features(observation)
 
-    def from_matrix(self, K) -> Float[Array, 6]:
+    def from_matrix(self, K) -> Float[Array, "6"]:
         return jnp.reshape(K, (-1,))
 
     def equations(self, theta) -> str:
