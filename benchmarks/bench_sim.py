@@ -70,7 +70,14 @@ def main(argv=None):
     controller = baseline_controller()
     dt = float(scenario.dt)
     never = jnp.asarray(1e6)  # a lap target never reached: every step is simulated
-    lines = [f"Machine: {_machine()}", ""]
+    lines = [
+        "# Simulator speed",
+        "",
+        "Command: `make bench` (`taskset -c 0 python -m benchmarks.bench_sim`).",
+        "",
+        f"Machine: {_machine()}",
+        "",
+    ]
     lines += [
         "| case | rovers | control steps | compile [s] | run median [s] (p10-p90) "
         "| sim-s per wall-s | per control step [us] |",
