@@ -13,6 +13,7 @@ import numpy as np
 from ..learn import Learner, LearnerConfig, OnlineLearner
 from ..scenario import Scenario
 from .convergence import control_convergence_time, dynamics_convergence_time
+from .metrics import compute_metrics
 from .run import default_steps, simulate
 
 
@@ -66,8 +67,6 @@ def run_learner(
     acted = np.asarray(trace.acted[:n])
     switch = np.flatnonzero(acted == 1)
     t_c = t_ctrl if np.isfinite(t_ctrl) else 0.0
-    from .metrics import compute_metrics
-
     metrics = compute_metrics(trace, scenario.dt, scenario.track, t_c)
     full = compute_metrics(trace, scenario.dt, scenario.track, 0.0)
     out = {
