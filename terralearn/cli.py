@@ -11,7 +11,7 @@ import math
 import os
 import sys
 
-CONTROLLERS = ("baseline", "ga")
+CONTROLLERS = ("baseline", "ga", "nn")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -51,6 +51,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--mu-s", type=_finite, help="lateral friction mu_s (>= 0)")
     run.add_argument("--mu-w", type=_finite, help="longitudinal friction mu_w (>= 0)")
     run.add_argument("--json", action="store_true", help="print one JSON object")
+    nn = run.add_argument_group("neural-network comparator (--controller nn)")
+    nn.add_argument("--network", metavar="FILE", help="load trained networks instead of training")
+    nn.add_argument("--save-network", metavar="FILE", help="save the trained networks to FILE")
+    nn.add_argument("--train-seed", type=_integer, default=0, help="PRNG seed of the training")
     return parser
 
 
@@ -67,6 +71,18 @@ def _validate_run(args) -> None:
     for flag, value in (("--mu-s", args.mu_s), ("--mu-w", args.mu_w)):
         if value is not None and value < 0.0:
             raise UsageError(f"argument {flag}: must be >= 0, got {value}")
+    if args.controller != "nn":
+        for flag, value in (("--network", args.network), ("--save-network", args.save_network)):
+            if value is not None:
+                raise UsageError(f"argument {flag}: only with --controller nn")
+    if args.network is not None and args.save_network is not None:
+        raise UsageError("argument --save-network: not with --network (nothing is trained)")
+    if args.network is not None and not os.path.isfile(args.network):
+        raise UsageError(f"argument --network: no such file {args.network!r}")
+    if args.save_network is not None:
+        folder = os.path.dirname(os.path.abspath(args.save_network))
+        if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
+            raise UsageError(f"argument --save-network: cannot write to {folder!r}")
 
 
 def _enable_compilation_cache() -> None:
@@ -81,6 +97,7 @@ def _enable_compilation_cache() -> None:
 def _run(args) -> dict:
     _enable_compilation_cache()
     from .experiment import run_baseline
+    from .experiment.run import summary
     from .scenario import Scenario
 
     changes = {}
@@ -99,21 +116,35 @@ def _run(args) -> dict:
         out["equations"] = learner.model_equations(result.controller_state)
         out.update(_terrain_keys(scenario))
         return out
+    if args.controller == "nn":
+        out = _run_network(args, scenario)
+        out.pop("result")
+        out.update(_terrain_keys(scenario))
+        return out
     result, wall = run_baseline(scenario, args.seed, args.laps)
-    m = result.metrics
     return {
-        "controller": args.controller,
-        "seed": args.seed,
-        "laps": int(m.laps),
-        "laps_target": args.laps,
-        "completed": bool(m.completed),
-        "sim_time_s": float(m.sim_time_s),
-        "J_r": float(m.J_r),
-        "J_v": float(m.J_v),
-        "J_tot": float(m.J_tot),
-        "wall_s": wall,
+        **summary("baseline", args.seed, args.laps, result.metrics, wall),
         **_terrain_keys(scenario),
     }
+
+
+def _run_network(args, scenario) -> dict:
+    from .experiment.network_run import run_network, train_network
+    from .learn import neural
+
+    if args.network is not None:
+        try:
+            comparator = neural.load(args.network)
+        except (ValueError, OSError) as error:
+            raise UsageError(f"argument --network: {error}") from None
+        training = {"train_wall_s": 0.0, "train_seed": None}
+    else:
+        comparator, training = train_network(scenario, args.train_seed)
+        if args.save_network is not None:
+            neural.save(args.save_network, comparator, {"train_seed": args.train_seed})
+    out = run_network(scenario, args.seed, args.laps, comparator, training)
+    out["network_file"] = args.network or args.save_network
+    return out
 
 
 def _terrain_keys(scenario) -> dict:
@@ -128,6 +159,13 @@ def _print_table(out: dict) -> None:
     if out["controller"] == "ga":
         _print_learner(out)
         return
+    extra = []
+    if out["controller"] == "nn":
+        extra = [
+            ("exploration (simulated) [s]", f"{out['exploration_sim_s']:.0f}"),
+            ("training wall time [s]", f"{out['train_wall_s']:.1f}"),
+            ("online step [ms] p50 / p99", f"{out['step_ms_p50']:.3f} / {out['step_ms_p99']:.3f}"),
+        ]
     print(
         f"terralearn run: controller={out['controller']} seed={out['seed']} "
         f"slope={out['slope_deg']:.1f} deg mu_s={out['mu_s']:g} mu_w={out['mu_w']:g}"
@@ -139,6 +177,7 @@ def _print_table(out: dict) -> None:
         ("J_v  = int |V_d - V.b1| dt [m]", f"{out['J_v']:.2f}"),
         ("J_tot", f"{out['J_tot']:.2f}"),
         ("wall time after compilation [s]", f"{out['wall_s']:.3f}"),
+        *extra,
     ]
     width = max(len(r[0]) for r in rows)
     for name, value in rows:
@@ -172,6 +211,15 @@ def _print_learner(out: dict) -> None:
     print(out["equations"])
 
 
+def _finite_or_none(value):
+    """NaN / inf (e.g. 'never switched') as JSON null: strict JSON has no NaN."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, list):
+        return [_finite_or_none(v) for v in value]
+    return value
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -180,7 +228,8 @@ def main(argv: list[str] | None = None) -> int:
             _validate_run(args)
             out = _run(args)
             if args.json:
-                print(json.dumps({k: v for k, v in out.items() if k != "equations"}))
+                out = {k: _finite_or_none(v) for k, v in out.items() if k != "equations"}
+                print(json.dumps(out, allow_nan=False))
             else:
                 _print_table(out)
     except UsageError as error:

@@ -22,6 +22,10 @@ def _run(*args):
         (["--mu-s", "-0.5"], "--mu-s"),
         (["--mu-w", "abc"], "--mu-w"),
         (["--mu-w", "nan"], "--mu-w"),
+        (["--controller", "nn", "--network", "/nonexistent/net.eqx"], "--network"),
+        (["--controller", "baseline", "--network", "x.eqx"], "--network"),
+        (["--controller", "nn", "--save-network", "/nonexistent/dir/net.eqx"], "--save-network"),
+        (["--controller", "nn", "--network", "pyproject.toml"], "--network"),
     ],
 )
 def test_bad_input_is_one_line_exit_2(args, name):
@@ -64,3 +68,17 @@ def test_run_ga_json_keys():
     assert len(out["mu_w_ci"]) == 2 and out["mu_w_ci"][0] <= out["mu_w_hat"] <= out["mu_w_ci"][1]
     assert len(out["K"]) == 2 and len(out["K"][0]) == 3
     assert out["step_ms_p50"] > 0 and out["laps"] == 1
+
+
+def test_nn_trains_saves_and_reloads_the_same_network(tmp_path):
+    path = tmp_path / "net.eqx"
+    common = ("run", "--controller", "nn", "--laps", "1", "--seed", "1", "--json")
+    trained = _run(*common, "--save-network", str(path))
+    assert trained.returncode == 0, trained.stderr
+    loaded = _run(*common, "--network", str(path))
+    assert loaded.returncode == 0, loaded.stderr
+    a, b = json.loads(trained.stdout), json.loads(loaded.stdout)
+    for key in ("controller", "laps", "J_r", "J_v", "J_tot", "train_wall_s", "step_ms_p50"):
+        assert key in a
+    assert a["train_wall_s"] > 0 and b["train_wall_s"] == 0
+    assert a["completed"] and (a["J_r"], a["J_v"]) == (b["J_r"], b["J_v"])

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 
 from .._types import Point, Scalar, State
 from ..sensing import wrap_angle
-from ..tracks import Track, look_ahead, nearest
+from ..tracks import Track, nearest, point_at
 
 
 class Observation(eqx.Module):
@@ -30,6 +30,9 @@ class Observation(eqx.Module):
     look_ahead_point : the pure-pursuit target [m], plane frame.
     rear_axle : rear-axle position [m], plane frame.
     look_ahead : look-ahead distance ``L_d`` [m].
+    reference_bearing : what ``alpha`` would be on the track: the bearing of the
+        look-ahead point from the track point nearest the rear axle, relative to the track
+        tangent there [rad] (zero on a straight, about ``kappa L_d / 2`` on a curve).
     """
 
     state: State
@@ -41,6 +44,7 @@ class Observation(eqx.Module):
     look_ahead_point: Point
     rear_axle: Point
     look_ahead: Scalar
+    reference_bearing: Scalar
 
 
 def observe(
@@ -59,8 +63,14 @@ def observe(
     psi = estimate[4]
     b1 = jnp.stack([jnp.cos(psi), jnp.sin(psi)])
     rear = estimate[:2] - cg_to_rear * b1
-    target = look_ahead(track, rear, look_ahead_distance)
+    near_rear = nearest(track, rear)
+    target = point_at(track, near_rear.arc + look_ahead_distance)[0]
     to_target = target - rear
+    from_track = target - near_rear.point
+    reference_bearing = wrap_angle(
+        jnp.arctan2(from_track[1], from_track[0])
+        - jnp.arctan2(near_rear.tangent[1], near_rear.tangent[0])
+    )
     alpha = wrap_angle(jnp.arctan2(to_target[1], to_target[0]) - psi)
     near = nearest(track, estimate[:2])
     tangent_angle = jnp.arctan2(near.tangent[1], near.tangent[0])
@@ -74,4 +84,5 @@ def observe(
         look_ahead_point=target,
         rear_axle=rear,
         look_ahead=jnp.asarray(look_ahead_distance, float),
+        reference_bearing=reference_bearing,
     )

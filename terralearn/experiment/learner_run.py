@@ -14,13 +14,15 @@ from ..learn import Learner, LearnerConfig, OnlineLearner
 from ..scenario import Scenario
 from .convergence import control_convergence_time, dynamics_convergence_time
 from .metrics import compute_metrics
-from .run import default_steps, simulate
+from .run import summary, timed_simulate
 
 
-def online_step_times(learner: Learner, scenario: Scenario, key, measurements) -> np.ndarray:
+def online_step_times(controller, scenario: Scenario, key, measurements) -> np.ndarray:
     """Wall time [s] of each online ``step`` (after compilation) over ``measurements``,
-    and the actions, for comparison with the batch run."""
-    online = OnlineLearner(learner=learner, scenario=scenario)
+    and the actions, for comparison with the batch run. ``controller`` is any closed-loop
+    controller (the learner, the baseline, the network); the step includes the
+    estimator and the observation, as on a rover."""
+    online = OnlineLearner(learner=controller, scenario=scenario)
     step = eqx.filter_jit(online.step)
     state = online.init(key, measurements[0])
     # compile: the state returned by a step can differ from init's in weak types, so two
@@ -43,14 +45,8 @@ def run_learner(
     """Run the GA learner on ``scenario``; returns the summary (see ``terralearn run``),
     plus ``"result"`` (the batch :class:`RunResult`) and ``"learner"``."""
     learner = Learner.for_scenario(scenario, config)
-    steps = default_steps(scenario, laps)
     key = jax.random.key(seed)
-    laps_arr = jnp.asarray(float(laps))
-    jax.block_until_ready(simulate(scenario, learner, key, laps_arr, steps))  # compile
-    start = time.perf_counter()
-    result = simulate(scenario, learner, key, laps_arr, steps)
-    jax.block_until_ready(result)
-    wall = time.perf_counter() - start
+    result, wall = timed_simulate(scenario, learner, seed, laps)
 
     trace = result.trace
     n = int(np.sum(np.asarray(trace.active)))
@@ -69,22 +65,10 @@ def run_learner(
     t_c = t_ctrl if np.isfinite(t_ctrl) else 0.0
     metrics = compute_metrics(trace, scenario.dt, scenario.track, t_c)
     full = compute_metrics(trace, scenario.dt, scenario.track, 0.0)
-    out = {
-        "controller": "ga",
-        "seed": seed,
-        "laps": int(metrics.laps),
-        "laps_target": laps,
-        "completed": bool(metrics.completed),
-        "sim_time_s": float(metrics.sim_time_s),
-        "T_c": t_c,
-        "J_r": float(metrics.J_r),
-        "J_v": float(metrics.J_v),
-        "J_tot": float(metrics.J_tot),
-        "J_r_full": float(full.J_r),
-        "J_v_full": float(full.J_v),
-        "J_tot_full": float(full.J_tot),
-        "wall_s": wall,
-    }
+    out = summary("ga", seed, laps, metrics, wall)
+    out.update(
+        T_c=t_c, J_r_full=float(full.J_r), J_v_full=float(full.J_v), J_tot_full=float(full.J_tot)
+    )
     low, high = np.asarray(est.low[n - 1]), np.asarray(est.high[n - 1])
     for i, name in enumerate(learner.model.names):
         out[f"{name}_hat"] = float(values[-1, i])

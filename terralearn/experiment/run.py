@@ -39,6 +39,34 @@ def simulate(scenario: Scenario, controller, key, laps, steps: int, t_c=0.0) -> 
     return RunResult(trace=trace, metrics=metrics, controller_state=final)
 
 
+def summary(controller: str, seed: int, laps: int, metrics: Metrics, wall_s: float) -> dict:
+    """The JSON keys every ``terralearn run`` reports."""
+    return {
+        "controller": controller,
+        "seed": seed,
+        "laps": int(metrics.laps),
+        "laps_target": laps,
+        "completed": bool(metrics.completed),
+        "sim_time_s": float(metrics.sim_time_s),
+        "J_r": float(metrics.J_r),
+        "J_v": float(metrics.J_v),
+        "J_tot": float(metrics.J_tot),
+        "wall_s": wall_s,
+    }
+
+
+def timed_simulate(scenario: Scenario, controller, seed: int, laps: int):
+    """:func:`simulate` for ``laps`` laps; returns the result and the wall time after
+    compilation [s] (compiled ahead of time, so the run is not repeated)."""
+    steps = default_steps(scenario, laps)
+    key = jax.random.key(seed)
+    laps_arr = jnp.asarray(float(laps))
+    compiled = simulate.lower(scenario, controller, key, laps_arr, steps).compile()
+    start = time.perf_counter()
+    result = jax.block_until_ready(compiled(scenario, controller, key, laps_arr, steps))
+    return result, time.perf_counter() - start
+
+
 def baseline_controller(params: BaselineParams | None = None) -> PolicyController:
     return PolicyController(baseline_policy, params or BaselineParams(), controller_id=0)
 
@@ -47,12 +75,4 @@ def run_baseline(
     scenario: Scenario, seed: int, laps: int, params: BaselineParams | None = None
 ) -> tuple[RunResult, float]:
     """A baseline run; returns the result and the wall time after compilation [s]."""
-    steps = default_steps(scenario, laps)
-    controller = baseline_controller(params)
-    key = jax.random.key(seed)
-    laps = jnp.asarray(laps, float)
-    simulate(scenario, controller, key, laps, steps)  # compile (and warm up)
-    start = time.perf_counter()
-    result = simulate(scenario, controller, key, laps, steps)
-    jax.block_until_ready(result)
-    return result, time.perf_counter() - start
+    return timed_simulate(scenario, baseline_controller(params), seed, laps)

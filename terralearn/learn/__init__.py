@@ -1,5 +1,6 @@
 """The co-evolving GA learner: operators, populations, models, policies, fitness."""
 
+from . import neural
 from .fitness import control_fitness, inverse_model, window_dynamics_fitness
 from .learner import Estimates, Learner, LearnerConfig, LearnerInfo, LearnerState, OnlineLearner
 from .models import FrictionModel, ModelContext
@@ -20,5 +21,6 @@ __all__ = [
     "PopulationState",
     "control_fitness",
     "inverse_model",
+    "neural",
     "window_dynamics_fitness",
 ]

@@ -1,0 +1,232 @@
+"""Experiment configuration: every scenario, controller and learner parameter, from TOML.
+
+A configuration file has the tables ``[run]``, ``[scenario]`` (with sub-tables
+``[scenario.vehicle]``, ``[scenario.noise]``, ``[scenario.estimator]``,
+``[scenario.stepper]``), ``[baseline]``, ``[learner]`` and ``[network]``; every key is
+a field of the corresponding object (``Vehicle``, ``SensorNoise``, ``KalmanFilter``,
+``MoreauStepper``, ``BaselineParams``, ``LearnerConfig``, ``NetworkConfig``), plus the
+scenario shortcuts ``slope_deg``, ``mu_s``, ``mu_w``. Unknown keys, wrong types and
+out-of-range values raise :class:`ConfigError` naming the key (``learner.window``).
+Example: ``docs/reproduce.md``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+from ..control import BaselineParams
+from ..learn import LearnerConfig
+from ..learn.neural import NetworkConfig
+from ..scenario import Scenario
+
+
+class ConfigError(ValueError):
+    """A bad configuration value; the message starts with the key."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """What ``terralearn reproduce`` runs.
+
+    Attributes
+    ----------
+    seeds : number of seeds (noise draws; seeds ``0 .. seeds - 1``).
+    laps : laps per run (the paper: 10).
+    train_seed : PRNG seed of the network's training (trained once per experiment).
+    """
+
+    seeds: int = 5
+    laps: int = 10
+    train_seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    run: RunConfig = dataclasses.field(default_factory=RunConfig)
+    scenario: Scenario = dataclasses.field(default_factory=Scenario.paper)
+    baseline: BaselineParams = dataclasses.field(default_factory=BaselineParams)
+    learner: LearnerConfig = dataclasses.field(default_factory=LearnerConfig)
+    network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
+
+    def to_dict(self) -> dict:
+        """Every parameter as plain JSON-able values (for the manifest)."""
+        return {
+            "run": _plain(self.run),
+            "scenario": {
+                "slope_deg": math.degrees(float(self.scenario.terrain.slope)),
+                "mu_s": float(self.scenario.terrain.mu_s),
+                "mu_w": float(self.scenario.terrain.mu_w),
+                **{
+                    name: _plain(getattr(self.scenario, name))
+                    for name in _SCENARIO_SCALARS + tuple(_SCENARIO_TABLES)
+                },
+            },
+            "baseline": _plain(self.baseline),
+            "learner": _plain(self.learner),
+            "network": _plain(self.network),
+        }
+
+
+_SCENARIO_SCALARS = ("gravity", "dt", "desired_speed", "look_ahead")
+_SCENARIO_TABLES = ("vehicle", "noise", "estimator", "stepper")
+#: keys that must be strictly positive (everything else numeric: >= 0)
+_POSITIVE = {
+    "scenario.dt",
+    "scenario.desired_speed",
+    "scenario.look_ahead",
+    "scenario.gravity",
+    "scenario.vehicle.mass",
+    "scenario.vehicle.inertia",
+    "scenario.vehicle.cg_to_rear",
+    "scenario.vehicle.cg_to_front",
+    "scenario.vehicle.wheel_radius",
+    "scenario.vehicle.max_steer",
+    "scenario.vehicle.max_wheel_rate",
+    "baseline.wheelbase",
+    "learner.identifiable_rel_width",
+    "learner.evidence_forgetting",
+    "learner.smoothing_time",
+}
+_AT_MOST_ONE = {"learner.crossover_rate", "learner.evidence_forgetting"}
+_CHOICES = {"learner.fitness": ("window", "paper")}
+_SIGNED = {"run.train_seed", "network.burn_in", "network.refine"}
+
+
+def _plain(value):
+    if dataclasses.is_dataclass(value):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, bool | int | str):
+        return value
+    array = np.asarray(value)
+    return array.tolist() if array.ndim else float(array)
+
+
+def _check_number(key: str, value, like):
+    if isinstance(like, bool) or isinstance(value, bool):
+        if not (isinstance(like, bool) and isinstance(value, bool)):
+            raise ConfigError(
+                f"{key}: must be {'true or false' if isinstance(like, bool) else 'a number'}, got {value!r}"
+            )
+        return value
+    if isinstance(like, int):
+        if not isinstance(value, int):
+            raise ConfigError(f"{key}: must be an integer, got {value!r}")
+        low = 0 if key in _SIGNED else 1
+        if value < low:
+            raise ConfigError(f"{key}: must be >= {low}, got {value}")
+        return value
+    if not isinstance(value, int | float):
+        raise ConfigError(f"{key}: must be a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ConfigError(f"{key}: must be finite, got {value}")
+    if key in _POSITIVE and value <= 0:
+        raise ConfigError(f"{key}: must be > 0, got {value}")
+    if value < 0:
+        raise ConfigError(f"{key}: must be >= 0, got {value}")
+    if key in _AT_MOST_ONE and value > 1:
+        raise ConfigError(f"{key}: must be <= 1, got {value}")
+    return value
+
+
+def _convert(key: str, value, like):
+    """``value`` from TOML, checked against the current value ``like``."""
+    if key in _CHOICES:
+        if value not in _CHOICES[key]:
+            raise ConfigError(f"{key}: must be one of {', '.join(_CHOICES[key])}, got {value!r}")
+        return value
+    if isinstance(like, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: must be a string, got {value!r}")
+        return value
+    if isinstance(like, bool | int | float):
+        return _check_number(key, value, like)
+    shape = np.shape(like)
+    if shape == ():
+        return _check_number(key, value, 0.0)
+    if not isinstance(value, list) or np.shape(value) != shape:
+        raise ConfigError(f"{key}: must be a list of shape {list(shape)}, got {value!r}")
+    items = [_check_number(key, v, 0.0) for v in np.ravel(np.asarray(value, dtype=object))]
+    return np.asarray(items, float).reshape(shape)
+
+
+def _replace(prefix: str, obj, table: dict):
+    """``obj`` with the fields in ``table`` replaced (checked; unknown keys rejected)."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"{prefix}: must be a table")
+    names = {f.name for f in dataclasses.fields(obj)}
+    changes = {}
+    for key, value in table.items():
+        full = f"{prefix}.{key}"
+        if key not in names:
+            raise ConfigError(f"{full}: unknown key (known: {', '.join(sorted(names))})")
+        changes[key] = _convert(full, value, getattr(obj, key))
+    try:
+        return dataclasses.replace(obj, **changes)
+    except (ValueError, TypeError) as error:
+        raise ConfigError(f"{prefix}.{error}") from None
+
+
+def _scenario(table: dict) -> Scenario:
+    import jax.numpy as jnp
+
+    if not isinstance(table, dict):
+        raise ConfigError("scenario: must be a table")
+    scenario = Scenario.paper()
+    changes = {}
+    shortcuts = {"slope_deg": None, "mu_s": None, "mu_w": None}
+    known = set(shortcuts) | set(_SCENARIO_SCALARS) | set(_SCENARIO_TABLES)
+    for key, value in table.items():
+        full = f"scenario.{key}"
+        if key not in known:
+            raise ConfigError(f"{full}: unknown key (known: {', '.join(sorted(known))})")
+        if key == "slope_deg":
+            value = _check_number(full, value, 0.0)
+            if value >= 60:
+                raise ConfigError(f"{full}: must be in [0, 60) degrees, got {value}")
+            changes["slope"] = jnp.asarray(math.radians(value))
+        elif key in ("mu_s", "mu_w"):
+            changes[key] = jnp.asarray(_check_number(full, value, 0.0))
+        elif key in _SCENARIO_SCALARS:
+            changes[key] = _check_number(full, value, 0.0)
+        else:
+            changes[key] = _replace(full, getattr(scenario, key), value)
+    return scenario.replace(**changes)
+
+
+def parse(data: dict) -> ExperimentConfig:
+    """An :class:`ExperimentConfig` from a parsed TOML document."""
+    sections = {f.name for f in dataclasses.fields(ExperimentConfig)}
+    for key in data:
+        if key not in sections:
+            raise ConfigError(f"{key}: unknown table (known: {', '.join(sorted(sections))})")
+    config = ExperimentConfig()
+    changes = {}
+    for name in ("run", "baseline", "learner", "network"):
+        if name in data:
+            changes[name] = _replace(name, getattr(config, name), data[name])
+    if "scenario" in data:
+        changes["scenario"] = _scenario(data["scenario"])
+    config = dataclasses.replace(config, **changes)
+    learner = config.learner
+    for size in ("dynamics_size", "control_size"):
+        if learner.elite > getattr(learner, size):
+            raise ConfigError(f"learner.elite: must be <= learner.{size}, got {learner.elite}")
+    return config
+
+
+def load(path: str | Path) -> ExperimentConfig:
+    """Read and check a TOML configuration file."""
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except OSError as error:
+        raise ConfigError(f"--config: cannot read {str(path)!r} ({error.strerror})") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"--config: {path}: invalid TOML ({error})") from None
+    return parse(data)
