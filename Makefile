@@ -1,5 +1,5 @@
 # terralearn: two set-up commands on a fresh machine with only python3 and make.
-#   make run   -> creates .venv, installs, runs the main job
+#   make run   -> creates .venv, installs, runs terralearn reproduce (runs/reproduce/)
 #   make test  -> creates .venv, installs with dev extras, runs ruff and the tests
 PYTHON ?= python3
 VENV := .venv
@@ -22,7 +22,7 @@ $(VENV)/.installed-dev: pyproject.toml | $(BIN)/python
 	touch $@ $(VENV)/.installed
 
 run: $(VENV)/.installed
-	$(BIN)/terralearn run --controller baseline
+	$(BIN)/terralearn reproduce --force --out runs/reproduce
 
 test: $(VENV)/.installed-dev
 	$(BIN)/ruff check terralearn tests benchmarks

@@ -51,6 +51,14 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--mu-s", type=_finite, help="lateral friction mu_s (>= 0)")
     run.add_argument("--mu-w", type=_finite, help="longitudinal friction mu_w (>= 0)")
     run.add_argument("--json", action="store_true", help="print one JSON object")
+    rep = sub.add_parser("reproduce", help="the paper's experiment: tables and figures")
+    rep.add_argument("--seeds", type=_integer, help="seeds (default 5, or the config's)")
+    rep.add_argument("--laps", type=_integer, help="laps per run (default 10)")
+    rep.add_argument("--out", default="runs/reproduce", help="run directory to write")
+    rep.add_argument("--config", metavar="FILE.toml", help="experiment configuration")
+    rep.add_argument("--force", action="store_true", help="replace an existing --out")
+    report = sub.add_parser("report", help="remake tables and figures from a run directory")
+    report.add_argument("dir", help="a directory written by terralearn reproduce")
     nn = run.add_argument_group("neural-network comparator (--controller nn)")
     nn.add_argument("--network", metavar="FILE", help="load trained networks instead of training")
     nn.add_argument("--save-network", metavar="FILE", help="save the trained networks to FILE")
@@ -112,13 +120,14 @@ def _run(args) -> dict:
         from .experiment.learner_run import run_learner
 
         out = run_learner(scenario, args.seed, args.laps)
-        learner, result = out.pop("learner"), out.pop("result")
-        out["equations"] = learner.model_equations(result.controller_state)
+        for key in ("learner", "result", "step_times_s"):
+            out.pop(key)
         out.update(_terrain_keys(scenario))
         return out
     if args.controller == "nn":
         out = _run_network(args, scenario)
         out.pop("result")
+        out.pop("step_times_s", None)
         out.update(_terrain_keys(scenario))
         return out
     result, wall = run_baseline(scenario, args.seed, args.laps)
@@ -220,10 +229,94 @@ def _finite_or_none(value):
     return value
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+def _reproduce(args, argv) -> int:
+    import dataclasses
+
+    from .experiment import config as experiment_config
+
+    for flag, value in (("--seeds", args.seeds), ("--laps", args.laps)):
+        if value is not None and value < 1:
+            raise UsageError(f"argument {flag}: must be >= 1, got {value}")
     try:
+        config = (
+            experiment_config.load(args.config)
+            if args.config
+            else experiment_config.ExperimentConfig()
+        )
+    except experiment_config.ConfigError as error:
+        raise UsageError(f"config: {error}" if args.config else str(error)) from None
+    run = config.run
+    if args.seeds is not None:
+        run = dataclasses.replace(run, seeds=args.seeds)
+    if args.laps is not None:
+        run = dataclasses.replace(run, laps=args.laps)
+    config = dataclasses.replace(config, run=run)
+    _enable_compilation_cache()
+    from tqdm import tqdm
+
+    from .experiment.reproduce import Interrupted, OutputError, check_output, reproduce
+    from .reports.report import markdown_tables
+
+    try:
+        check_output(args.out, args.force)
+    except OutputError as error:
+        raise UsageError(str(error)) from None
+    total = 3 * run.seeds + 1
+    with tqdm(total=total, desc="terralearn reproduce", unit="run", file=sys.stderr) as bar:
+
+        def tick(description):
+            bar.set_postfix_str(description)
+            bar.update()
+
+        try:
+            out = reproduce(config, args.out, args.force, tick, ["terralearn", *argv])
+        except Interrupted as stop:
+            bar.close()
+            print(
+                f"terralearn: interrupted; partial results (no report) in {stop.partial}",
+                file=sys.stderr,
+            )
+            return 130
+    import json as _json
+
+    tables = _json.loads((out / "tables.json").read_text())
+    print("\n".join(markdown_tables(tables)))
+    print(f"wrote {out}/ (report.md, tables.json, figures/, traces/, manifest.json)")
+    return 0
+
+
+def _report(args) -> int:
+    from pathlib import Path
+
+    folder = Path(args.dir)
+    for name in ("manifest.json", "results/runs.json"):
+        if not (folder / name).is_file():
+            raise UsageError(f"argument dir: {str(folder / name)!r} not found")
+    from .reports import make_report
+    from .reports.report import markdown_tables
+
+    try:
+        tables = make_report(folder)
+    except (ValueError, KeyError, OSError) as error:
+        raise UsageError(f"argument dir: cannot read the saved results ({error})") from None
+    print("\n".join(markdown_tables(tables)))
+    print(f"remade {folder}/report.md, tables.json and figures/")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    import signal
+
+    parser = build_parser()
+    raw = sys.argv[1:] if argv is None else list(argv)
+    args = parser.parse_args(raw)
+    # a kill (SIGTERM) is handled as Ctrl-C: the partial results are kept and named
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        if args.command == "reproduce":
+            return _reproduce(args, raw)
+        if args.command == "report":
+            return _report(args)
         if args.command == "run":
             _validate_run(args)
             out = _run(args)

@@ -109,9 +109,8 @@ def _plain(value):
 def _check_number(key: str, value, like):
     if isinstance(like, bool) or isinstance(value, bool):
         if not (isinstance(like, bool) and isinstance(value, bool)):
-            raise ConfigError(
-                f"{key}: must be {'true or false' if isinstance(like, bool) else 'a number'}, got {value!r}"
-            )
+            expected = "true or false" if isinstance(like, bool) else "a number"
+            raise ConfigError(f"{key}: must be {expected}, got {value!r}")
         return value
     if isinstance(like, int):
         if not isinstance(value, int):

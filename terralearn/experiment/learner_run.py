@@ -45,9 +45,19 @@ def run_learner(
     """Run the GA learner on ``scenario``; returns the summary (see ``terralearn run``),
     plus ``"result"`` (the batch :class:`RunResult`) and ``"learner"``."""
     learner = Learner.for_scenario(scenario, config)
-    key = jax.random.key(seed)
     result, wall = timed_simulate(scenario, learner, seed, laps)
+    out = learner_summary(learner, scenario, result, seed, laps, wall)
+    if time_online:
+        out.update(learner_online_summary(learner, scenario, result, seed))
+    out["result"] = result
+    out["learner"] = learner
+    return out
 
+
+def learner_summary(
+    learner: Learner, scenario: Scenario, result, seed: int, laps: int, wall: float
+) -> dict:
+    """The ``terralearn run --controller ga`` keys of one (unbatched) learner result."""
     trace = result.trace
     n = int(np.sum(np.asarray(trace.active)))
     info = trace.controller
@@ -81,15 +91,23 @@ def run_learner(
     out["learned_fraction"] = float(np.mean(acted == 1))
     gains = np.asarray(info.gains[n - 1])
     out["K"] = np.asarray(learner.policy.gains(gains)).tolist()
-    if time_online:
-        step_times, actions = online_step_times(learner, scenario, key, trace.measurement[: n + 1])
-        out["step_ms_p50"] = float(np.median(step_times) * 1e3)
-        out["step_ms_p99"] = float(np.percentile(step_times, 99) * 1e3)
-        # agreement to float rounding; a GA tie-break can amplify it later (docs/learner.md)
-        diff = np.abs(actions - np.asarray(trace.action[: n + 1])).max(axis=1)
-        out["online_batch_steps_agreeing"] = (
-            int(np.argmax(diff > 1e-4)) if np.any(diff > 1e-4) else n + 1
-        )
-    out["result"] = result
-    out["learner"] = learner
+    out["equations"] = learner.model_equations(result.controller_state)
     return out
+
+
+def learner_online_summary(learner: Learner, scenario: Scenario, result, seed: int) -> dict:
+    """Online step times and online/batch agreement of a learner run."""
+    trace = result.trace
+    n = int(np.sum(np.asarray(trace.active)))
+    key = jax.random.key(seed)
+    step_times, actions = online_step_times(learner, scenario, key, trace.measurement[: n + 1])
+    # agreement to float rounding; a GA tie-break can amplify it later (docs/learner.md)
+    diff = np.abs(actions - np.asarray(trace.action[: n + 1])).max(axis=1)
+    return {
+        "step_ms_p50": float(np.median(step_times) * 1e3),
+        "step_ms_p99": float(np.percentile(step_times, 99) * 1e3),
+        "online_batch_steps_agreeing": (
+            int(np.argmax(diff > 1e-4)) if np.any(diff > 1e-4) else n + 1
+        ),
+        "step_times_s": step_times,
+    }

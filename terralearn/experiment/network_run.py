@@ -58,5 +58,6 @@ def run_network(
         )
         out["step_ms_p50"] = float(np.median(step_times) * 1e3)
         out["step_ms_p99"] = float(np.percentile(step_times, 99) * 1e3)
+        out["step_times_s"] = step_times
     out["result"] = result
     return out

@@ -1,0 +1,304 @@
+"""``terralearn reproduce``: the paper's experiment (Sections IV-V) end to end.
+
+The baseline, the GA learner and the neural network drive the same scenario for the same
+seeds (same starting configuration and noise draws: the seed's key drives the noise of
+every controller alike). Each controller's seeds run as one vmapped batch; then every run
+is replayed in online mode (one Python call per control period, estimator included) to
+measure the compute per control step, as the paper's Tables 4-5 and Figure 7 do.
+
+Results go to a run directory (``docs/reproduce.md``): ``manifest.json``,
+``results/runs.json`` (per-run summaries), ``traces/<controller>.parquet``; the report
+(``tables.json``, ``report.md``, ``figures/``) is made from these saved files only, by
+:func:`terralearn.reports.make_report`. The directory is written under a temporary
+name beside the target and renamed into place at the end, so an interrupted run leaves
+no half-written report.
+"""
+
+from __future__ import annotations
+
+import datetime
+import importlib.metadata
+import json
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from ..learn import Learner
+from .config import ExperimentConfig
+from .learner_run import learner_online_summary, learner_summary, online_step_times
+from .network_run import train_network
+from .run import baseline_controller, default_steps, simulate, summary
+
+CONTROLLERS = ("baseline", "ga", "nn")
+_PACKAGES = ("terralearn", "jax", "jaxlib", "numpy", "scipy", "equinox", "optax", "pyarrow")
+
+
+class Interrupted(Exception):
+    """The run was interrupted; ``partial`` holds what was written so far."""
+
+    def __init__(self, partial: Path):
+        super().__init__(str(partial))
+        self.partial = partial
+
+
+class OutputError(ValueError):
+    """The output directory cannot be used (exists without ``--force``, unwritable)."""
+
+
+def check_output(out: str | Path, force: bool) -> Path:
+    """Refuse an existing ``out`` without ``force`` and an unwritable parent."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"argument --out: {str(out)!r} exists and is not a directory")
+    if out.exists() and any(out.iterdir()) and not force:
+        raise OutputError(f"argument --out: {str(out)!r} exists (use --force to replace it)")
+    parent = out.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputError(f"argument --out: cannot write to {str(parent)!r}")
+    return out
+
+
+def versions() -> dict:
+    found = {"python": platform.python_version()}
+    for name in _PACKAGES:
+        try:
+            found[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            found[name] = None
+    return found
+
+
+def machine() -> dict:
+    cpu = platform.processor() or "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(
+                (ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu
+            )
+    except OSError:
+        pass
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return {
+        "cpu": cpu,
+        "cores_usable": cores,
+        "system": f"{platform.system()} {platform.release()} {platform.machine()}",
+        "jax_backend": jax.devices()[0].platform,
+    }
+
+
+def _trace_table(controller: str, seed: int, result, step_times, learner=None) -> pa.Table:
+    trace = result.trace
+    n = int(np.sum(np.asarray(trace.active)))
+    column = {
+        "controller": [controller] * n,
+        "seed": np.full(n, seed, np.int32),
+        "step": np.arange(n, dtype=np.int32),
+        "time": np.asarray(trace.time[:n]),
+    }
+    for i, name in enumerate(("x", "y", "vx", "vy", "psi", "omega")):
+        column[name] = np.asarray(trace.truth[:n, i])
+        column[f"{name}_est"] = np.asarray(trace.estimate[:n, i])
+    for i, name in enumerate(("x_meas", "y_meas", "psi_meas")):
+        column[name] = np.asarray(trace.measurement[:n, i])
+    column["x_ref"] = np.asarray(trace.reference[:n, 0])
+    column["y_ref"] = np.asarray(trace.reference[:n, 1])
+    column["steer"] = np.asarray(trace.action[:n, 0])
+    column["wheel_rate"] = np.asarray(trace.action[:n, 1])
+    column["distance"] = np.asarray(trace.distance[:n])
+    column["speed_error"] = np.asarray(trace.speed_error[:n])
+    column["acted"] = np.asarray(trace.acted[:n], np.int32)
+    column["travelled"] = np.asarray(trace.travelled[:n])
+    column["step_compute_ms"] = np.asarray(step_times[:n]) * 1e3
+    if learner is not None:
+        est = trace.controller.estimates
+        for i, name in enumerate(learner.model.names):
+            column[f"{name}_hat"] = np.asarray(est.value[:n, i])
+            column[f"{name}_low"] = np.asarray(est.low[:n, i])
+            column[f"{name}_high"] = np.asarray(est.high[:n, i])
+            column[f"{name}_identifiable"] = np.asarray(est.identifiable[:n, i])
+        gains = np.asarray(jax.vmap(learner.policy.gains)(trace.controller.gains[:n]))
+        for r in range(gains.shape[1]):
+            for c in range(gains.shape[2]):
+                column[f"K_{r}{c}"] = gains[:, r, c]
+    return pa.table(column)
+
+
+def _batch(scenario, controller, seeds, laps):
+    """All seeds as one vmapped closed loop; the results and the wall time per run [s]."""
+    steps = default_steps(scenario, laps)
+    keys = jnp.stack([jax.random.key_data(jax.random.key(s)) for s in seeds])
+    laps_arr = jnp.asarray(float(laps))
+
+    @eqx.filter_jit
+    def run(keys):
+        return jax.vmap(
+            lambda k: simulate(scenario, controller, jax.random.wrap_key_data(k), laps_arr, steps)
+        )(keys)
+
+    compiled = run.lower(keys).compile()
+    start = time.perf_counter()
+    results = jax.block_until_ready(compiled(keys))
+    wall = (time.perf_counter() - start) / len(seeds)
+    return [jax.tree.map(lambda x, i=i: x[i], results) for i in range(len(seeds))], wall
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, float | np.floating):
+        value = float(value)
+        return value if np.isfinite(value) else None
+    if isinstance(value, np.integer | np.bool_):
+        return value.item()
+    return value
+
+
+def write_json(path: Path, data) -> None:
+    """Write JSON atomically (temporary file, then rename)."""
+    path = Path(path)
+    handle, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(handle, "w") as f:
+            json.dump(_jsonable(data), f, indent=2, allow_nan=False)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def run_experiment(config: ExperimentConfig, work: Path, progress=None) -> list[dict]:
+    """Run every controller for every seed; write traces and summaries under ``work``.
+
+    ``progress(description)`` is called once per finished unit of work (the bar)."""
+    tick = progress or (lambda description: None)
+    scenario = config.scenario
+    seeds = list(range(config.run.seeds))
+    laps = config.run.laps
+    (work / "traces").mkdir(parents=True, exist_ok=True)
+    (work / "results").mkdir(exist_ok=True)
+    runs: list[dict] = []
+
+    def finish(name, controller, results, wall, summarise, learner=None):
+        tables = []
+        for seed, result in zip(seeds, results, strict=True):
+            n = int(np.sum(np.asarray(result.trace.active)))
+            out = summarise(seed, result, wall)
+            if "step_times_s" not in out:
+                times, _ = online_step_times(
+                    controller, scenario, jax.random.key(seed), result.trace.measurement[: n + 1]
+                )
+                out["step_times_s"] = times
+            times = np.asarray(out.pop("step_times_s"))
+            out["step_ms_mean"] = float(np.mean(times) * 1e3)
+            out["step_ms_std"] = float(np.std(times) * 1e3)
+            out["step_ms_p50"] = float(np.median(times) * 1e3)
+            out["step_ms_p99"] = float(np.percentile(times, 99) * 1e3)
+            out["compute_total_s"] = float(np.sum(times[:n]))
+            tables.append(_trace_table(name, seed, result, times, learner))
+            runs.append(out)
+            tick(f"{name} seed {seed}")
+        pq.write_table(pa.concat_tables(tables), work / "traces" / f"{name}.parquet")
+
+    # baseline
+    controller = baseline_controller(config.baseline)
+    results, wall = _batch(scenario, controller, seeds, laps)
+    finish(
+        "baseline",
+        controller,
+        results,
+        wall,
+        lambda seed, result, wall: summary("baseline", seed, laps, result.metrics, wall),
+    )
+    # GA learner
+    learner = Learner.for_scenario(scenario, config.learner)
+    results, wall = _batch(scenario, learner, seeds, laps)
+
+    def summarise_learner(seed, result, wall):
+        out = learner_summary(learner, scenario, result, seed, laps, wall)
+        out.update(learner_online_summary(learner, scenario, result, seed))
+        return out
+
+    finish("ga", learner, results, wall, summarise_learner, learner)
+    # neural network: trained once, in the simulator, then driven on every seed
+    comparator, training = train_network(scenario, config.run.train_seed, config.network)
+    tick("nn training")
+    controller = comparator.controller()
+    results, wall = _batch(scenario, controller, seeds, laps)
+
+    def summarise_network(seed, result, wall):
+        out = summary("nn", seed, laps, result.metrics, wall)
+        out.update(
+            T_c=0.0,
+            T_c_control=comparator.exploration_time_s,
+            exploration_sim_s=comparator.exploration_time_s,
+            train_wall_s=training["train_wall_s"],
+            train_seed=config.run.train_seed,
+            training_samples=comparator.samples,
+        )
+        return out
+
+    finish("nn", controller, results, wall, summarise_network)
+    return runs
+
+
+def reproduce(
+    config: ExperimentConfig, out: str | Path, force: bool = False, progress=None, argv=None
+) -> Path:
+    """Run the experiment into ``out`` (see the module docstring); returns ``out``.
+
+    Work happens in ``<out>.partial-*`` beside ``out``; on success it is renamed to
+    ``out`` (an existing ``out`` is replaced only with ``force``). On an exception or
+    Ctrl-C the partial directory is left and the exception propagates."""
+    from ..reports import make_report
+
+    out = check_output(out, force)
+    out.absolute().parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(dir=out.absolute().parent, prefix=f"{out.name}.partial-"))
+    started = datetime.datetime.now(datetime.UTC)
+    manifest = {
+        "command": argv if argv is not None else sys.argv,
+        "config": config.to_dict(),
+        "seeds": list(range(config.run.seeds)),
+        "controllers": list(CONTROLLERS),
+        "versions": versions(),
+        "machine": machine(),
+        "start_time": started.isoformat(),
+    }
+    write_json(work / "manifest.json", {**manifest, "complete": False})
+    clock = time.perf_counter()
+    try:
+        runs = run_experiment(config, work, progress)
+        write_json(work / "results" / "runs.json", runs)
+        manifest["end_time"] = datetime.datetime.now(datetime.UTC).isoformat()
+        manifest["wall_s"] = time.perf_counter() - clock
+        manifest["complete"] = True
+        write_json(work / "manifest.json", manifest)
+        make_report(work)
+    except KeyboardInterrupt:
+        raise Interrupted(work) from None
+    if out.exists():
+        trash = out.absolute().parent / f".{out.name}.replaced-{os.getpid()}"
+        os.replace(out, trash)
+        os.replace(work, out)
+        shutil.rmtree(trash, ignore_errors=True)
+    else:
+        os.replace(work, out)
+    return out

@@ -1,0 +1,186 @@
+"""``terralearn reproduce`` and ``terralearn report``: a tiny run (2 seeds, 1 lap)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pyarrow.parquet as pq
+import pytest
+
+from terralearn.experiment import config as experiment_config
+
+TINY = """
+[run]
+seeds = 2
+laps = 1
+
+[network]
+episodes = 64
+train_steps = 600
+width = 32
+"""
+
+
+def _cli(*args, **kwargs):
+    return subprocess.run(
+        [sys.executable, "-m", "terralearn.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        **kwargs,
+    )
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("reproduce")
+    config = folder / "tiny.toml"
+    config.write_text(TINY)
+    out = folder / "run"
+    proc = _cli("reproduce", "--config", str(config), "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "Table 3" in proc.stdout
+    return out
+
+
+def _results(folder):
+    runs = json.loads((folder / "results" / "runs.json").read_text())
+    keep = ("controller", "seed", "laps", "completed", "sim_time_s", "J_r", "J_v", "J_tot")
+    return [{k: r[k] for k in keep} for r in runs]
+
+
+def test_run_directory_contents(run_dir):
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    assert manifest["complete"] and manifest["seeds"] == [0, 1]
+    assert manifest["config"]["network"]["episodes"] == 64
+    for key in ("versions", "machine", "start_time", "end_time", "command"):
+        assert key in manifest
+    assert manifest["versions"]["jax"]
+    runs = json.loads((run_dir / "results" / "runs.json").read_text())
+    assert sorted((r["controller"], r["seed"]) for r in runs) == [
+        (c, s) for c in ("baseline", "ga", "nn") for s in (0, 1)
+    ]
+    for controller in ("baseline", "ga", "nn"):
+        table = pq.read_table(run_dir / "traces" / f"{controller}.parquet")
+        assert {"seed", "time", "x", "y", "distance", "speed_error", "step_compute_ms"} <= set(
+            table.column_names
+        )
+        assert set(table.column("seed").to_pylist()) == {0, 1}
+    ga = pq.read_table(run_dir / "traces" / "ga.parquet")
+    assert {"mu_w_hat", "mu_w_low", "mu_w_high", "K_00", "K_12"} <= set(ga.column_names)
+    tables = json.loads((run_dir / "tables.json").read_text())
+    for name in ("table3", "table4", "table5", "table6"):
+        assert name in tables
+    row = tables["table3"]["rows"]["J_tot"]
+    assert row["baseline"]["paper"] == 2041 and row["baseline"]["measured"]["n"] == 2
+    report = (run_dir / "report.md").read_text()
+    assert "Table 6" in report and "mu_w" in report
+    for figure in ("fig4_trajectories", "fig5_distance_error", "fig6_speed_error"):
+        assert (run_dir / "figures" / f"{figure}.png").stat().st_size > 1000
+    assert (run_dir / "figures" / "fig7_compute_per_step.png").exists()
+    assert (run_dir / "figures" / "fig8_coefficients.png").exists()
+    assert not list(run_dir.parent.glob("run.partial-*"))
+
+
+def test_report_remakes_identical_tables(run_dir):
+    before = (run_dir / "tables.json").read_bytes(), (run_dir / "report.md").read_bytes()
+    (run_dir / "tables.json").unlink()
+    proc = _cli("report", str(run_dir))
+    assert proc.returncode == 0, proc.stderr
+    assert ((run_dir / "tables.json").read_bytes(), (run_dir / "report.md").read_bytes()) == before
+
+
+def test_refuses_to_overwrite_and_force_gives_the_same_numbers(run_dir, tmp_path):
+    config = tmp_path / "tiny.toml"
+    config.write_text(TINY)
+    before = _results(run_dir)
+    proc = _cli("reproduce", "--config", str(config), "--out", str(run_dir))
+    assert proc.returncode == 2 and "--out" in proc.stderr and "--force" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert _results(run_dir) == before
+    proc = _cli("reproduce", "--config", str(config), "--out", str(run_dir), "--force")
+    assert proc.returncode == 0, proc.stderr
+    assert _results(run_dir) == before  # same seeds and configuration: same numbers
+
+
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ("[learner]\nwindw = 3\n", "learner.windw"),
+        ("[learner]\ncrossover_rate = 1.5\n", "learner.crossover_rate"),
+        ("[scenario]\nslope_deg = 75.0\n", "scenario.slope_deg"),
+        ("[scenario.vehicle]\nmass = -1.0\n", "scenario.vehicle.mass"),
+        ("[network]\nepisodes = 0\n", "network.episodes"),
+        ("[tables]\nx = 1\n", "tables"),
+        ("[run\n", "invalid TOML"),
+    ],
+)
+def test_config_errors_name_the_key(tmp_path, text, key):
+    config = tmp_path / "bad.toml"
+    config.write_text(text)
+    out = tmp_path / "out"
+    proc = _cli("reproduce", "--config", str(config), "--out", str(out))
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and key in lines[0] and "Traceback" not in proc.stderr
+    assert not out.exists()
+
+
+def test_config_parse_applies_every_table():
+    config = experiment_config.parse(
+        {
+            "run": {"seeds": 3},
+            "scenario": {"slope_deg": 20.0, "mu_w": 0.6, "vehicle": {"mass": 2.0}},
+            "baseline": {"speed_gain": 5.0},
+            "learner": {"window": 6, "state_weights": [1, 1, 0, 0, 1, 0]},
+            "network": {"episodes": 32},
+        }
+    )
+    assert config.run.seeds == 3 and config.baseline.speed_gain == 5.0
+    assert abs(float(config.scenario.terrain.slope) - 0.349066) < 1e-5
+    assert float(config.scenario.vehicle.mass) == 2.0 and config.learner.window == 6
+    assert config.network.episodes == 32
+    assert config.to_dict()["learner"]["state_weights"] == [1.0, 1.0, 0.0, 0.0, 1.0, 0.0]
+
+
+def test_unwritable_output_is_refused(tmp_path):
+    not_a_folder = tmp_path / "file.txt"
+    not_a_folder.write_text("x")
+    proc = _cli("reproduce", "--out", str(not_a_folder / "run"))
+    assert proc.returncode == 2 and "--out" in proc.stderr and "cannot write" in proc.stderr
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        if os.access(locked, os.W_OK):
+            pytest.skip("running as a user who can write anywhere (root)")
+        proc = _cli("reproduce", "--out", str(locked / "run"))
+        assert proc.returncode == 2 and "--out" in proc.stderr
+    finally:
+        locked.chmod(0o700)
+
+
+def test_interrupt_leaves_no_report_and_names_the_partial_results(tmp_path):
+    config = tmp_path / "tiny.toml"
+    config.write_text(TINY)
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "terralearn.cli", "reproduce", "--config", str(config)]
+        + ["--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 120
+    while not list(tmp_path.glob("run.partial-*/manifest.json")) and time.time() < deadline:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 130, stderr
+    assert "partial results" in stderr
+    partial = list(tmp_path.glob("run.partial-*"))
+    assert len(partial) == 1 and str(partial[0]) in stderr
+    assert not out.exists() and not (partial[0] / "report.md").exists()
