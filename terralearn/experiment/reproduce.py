@@ -34,6 +34,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from .._io import atomic_write
 from ..learn import Learner
 from .config import ExperimentConfig
 from .learner_run import learner_online_summary, learner_summary, online_step_times
@@ -172,16 +173,8 @@ def _jsonable(value):
 
 def write_json(path: Path, data) -> None:
     """Write JSON atomically (temporary file, then rename)."""
-    path = Path(path)
-    handle, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(handle, "w") as f:
-            json.dump(_jsonable(data), f, indent=2, allow_nan=False)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    text = json.dumps(_jsonable(data), indent=2, allow_nan=False) + "\n"
+    atomic_write(path, text.encode())
 
 
 def run_experiment(config: ExperimentConfig, work: Path, progress=None) -> list[dict]:

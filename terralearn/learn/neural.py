@@ -29,8 +29,6 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import equinox as eqx
@@ -40,6 +38,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float
 
+from .._io import atomic_write
 from .._types import Action, Key
 from ..control import Observation
 from ..experiment.loop import closed_loop
@@ -539,15 +538,7 @@ def save(path: str | Path, comparator: NetworkComparator, metadata: dict | None 
     buffer = io.BytesIO()
     buffer.write((json.dumps(header) + "\n").encode())
     eqx.tree_serialise_leaves(buffer, comparator)
-    path = Path(path)
-    handle, tmp = tempfile.mkstemp(dir=path.parent or ".", prefix=f".{path.name}.")
-    try:
-        with os.fdopen(handle, "wb") as f:
-            f.write(buffer.getvalue())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, buffer.getvalue())
 
 
 def read_header(path: str | Path) -> dict:

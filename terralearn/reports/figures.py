@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import io
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
+
+from .._io import atomic_write
 
 CONTROLLERS = ("baseline", "ga", "nn")
 LABELS = {"baseline": "baseline", "ga": "learner (GA)", "nn": "neural network"}
@@ -18,14 +18,7 @@ COLOURS = {"baseline": "tab:gray", "ga": "tab:blue", "nn": "tab:orange"}
 def _save(figure, path: Path) -> None:
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png", dpi=110, bbox_inches="tight")
-    handle, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(handle, "wb") as f:
-            f.write(buffer.getvalue())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, buffer.getvalue())
 
 
 def _load(run_dir: Path, seed: int) -> dict:

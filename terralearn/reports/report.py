@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 from scipy import stats
+
+from .._io import atomic_write
 
 CONTROLLERS = ("baseline", "ga", "nn")
 NAMES = {"baseline": "Baseline", "ga": "Learner (GA)", "nn": "Neural network"}
@@ -131,17 +131,6 @@ def markdown_tables(tables: dict) -> list[str]:
     return lines
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    handle, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(handle, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _report_text(manifest: dict, runs: list[dict], tables: dict, figures: list[str]) -> str:
     config = manifest["config"]
     sc = config["scenario"]
@@ -193,6 +182,6 @@ def make_report(run_dir: str | Path) -> dict:
     tables = tables_from_runs(runs)
     (run_dir / "figures").mkdir(exist_ok=True)
     figures = make_figures(run_dir, manifest)
-    _atomic_write(run_dir / "tables.json", (json.dumps(tables, indent=2) + "\n").encode())
-    _atomic_write(run_dir / "report.md", _report_text(manifest, runs, tables, figures).encode())
+    atomic_write(run_dir / "tables.json", (json.dumps(tables, indent=2) + "\n").encode())
+    atomic_write(run_dir / "report.md", _report_text(manifest, runs, tables, figures).encode())
     return tables
