@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.cache/jax
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS ?= 0.5
 
-.PHONY: run test lint format bench clean
+.PHONY: run test lint format bench bench-sim clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -36,7 +36,15 @@ format: $(VENV)/.installed-dev
 	$(BIN)/ruff format terralearn tests benchmarks
 	$(BIN)/ruff check --fix terralearn tests benchmarks
 
-bench: $(VENV)/.installed
+$(VENV)/.installed-bench: pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet -e ".[bench]"
+	touch $@ $(VENV)/.installed
+
+# issue 6's suite (latency vs NumPy, throughput, identification vs scipy/pycma/evosax, memory)
+bench: $(VENV)/.installed-bench
+	$(BIN)/python -m benchmarks
+
+bench-sim: $(VENV)/.installed
 	$$(command -v taskset >/dev/null && echo taskset -c 0) $(BIN)/python -m benchmarks.bench_sim --out benchmarks/RESULTS-sim.md
 
 clean:

@@ -22,7 +22,8 @@ information (the bounds ``[0, 20]^2``; ``least_squares`` and CMA start at their 
 Beside them the Cramer-Rao bound of the same data: ``sqrt(diag((J^T Sigma^-1 J)^-1))``
 at the true coefficients, with ``Sigma`` the per-component residual variance at the truth
 (so it includes the estimator's error, which this objective propagates). Reported for 5
-to 120 s of driving and two noise levels; wall times after compilation.
+to 120 s of driving and two noise levels; wall times after the objective's compilation
+(each method's own loop compilation included).
 """
 
 from __future__ import annotations
@@ -179,13 +180,6 @@ def _evosax(q_batch, key):
     return np.asarray(state.best_solution)
 
 
-def _timed(fn, *args):
-    fn(*args)  # compile / warm up
-    start = time.perf_counter()
-    out = fn(*args)
-    return out, time.perf_counter() - start
-
-
 def run(noise_factors=(1.0, 10.0), durations=DURATIONS, seed: int = 0):
     """Rows of ``(noise, seconds, method, mu_s error, mu_w error, wall_s)`` (relative
     errors); method ``"CRB"`` holds the bound's relative standard deviations."""
@@ -198,14 +192,19 @@ def run(noise_factors=(1.0, 10.0), durations=DURATIONS, seed: int = 0):
             crb = cramer_rao(residuals, TRUTH) / TRUTH
             rows.append((factor, seconds, "CRB (rel. std)", crb[0], crb[1], float("nan")))
             key = jax.random.key(seed)
-            methods = {
-                "terralearn Population (GA)": lambda: _terralearn_ga(q_batch, key),
-                "scipy least_squares": lambda: _least_squares(residuals),
-                "pycma CMA-ES": lambda: _pycma(q_batch, seed),
-                "evosax CMA-ES": lambda: _evosax(q_batch, key),
-            }
-            for name, method in methods.items():
-                theta, wall = _timed(method)
+            # compile the objective first; each method's time then includes only its own
+            # (small) loop compilation, which is part of using it
+            jax.block_until_ready((residuals(jnp.asarray(TRUTH)), q_batch(jnp.ones((8, 2)))))
+            methods = (
+                ("terralearn Population (GA)", _terralearn_ga, (q_batch, key)),
+                ("scipy least_squares", _least_squares, (residuals,)),
+                ("pycma CMA-ES", _pycma, (q_batch, seed)),
+                ("evosax CMA-ES", _evosax, (q_batch, key)),
+            )
+            for name, method, args in methods:
+                start = time.perf_counter()
+                theta = method(*args)
+                wall = time.perf_counter() - start
                 error = np.abs(np.asarray(theta, float) - TRUTH) / TRUTH
                 rows.append((factor, seconds, name, error[0], error[1], wall))
     return rows
@@ -224,5 +223,8 @@ def table(rows) -> list[str]:
 
 
 if __name__ == "__main__":
-    for line in table(run()):
-        print(line)
+    import json
+    import sys
+
+    with open(sys.argv[1], "w") as f:
+        json.dump(run(), f)

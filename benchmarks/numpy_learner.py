@@ -4,9 +4,9 @@ the same learner step").
 
 It does the same work per control period as :class:`terralearn.learn.Learner` in the
 paper's configuration (``LearnerConfig.paper()``): the Kalman filter update and the
-observation; the two-leg window predictions of every dynamics member and the central-
-difference probes of the evidence (``W * P + 2 D + 1`` chains of two one-period model
-predictions, 100 Moreau substeps each); Eq. 4 from the estimate one step back; the
+observation; the central-difference probes of the evidence (``2 D + 1`` chains of two
+one-period model predictions, 100 Moreau substeps each); Eq. 4 for every dynamics member
+from the estimate one step back; the
 Gauss-Newton evidence and the intervals; Eq. 7 for every control member (closed-loop
 rollouts of ``n`` periods with the model's 20-substep stepper and the observation
 recomputed); ranking, Gaussian-rank selection, blend crossover, mutation, elites and
@@ -262,22 +262,25 @@ class NumpyLearner:
         best = self.dyn[np.argmin(self.dyn_fit)] if np.isfinite(self.dyn_fit).any() else self.dyn[0]
         step_size = 1e-2 * np.maximum(np.abs(best), 0.1)
         probes = best + np.concatenate([np.zeros((1, 2)), np.diag(step_size), -np.diag(step_size)])
-        thetas = np.concatenate([np.repeat(self.dyn, W, axis=0), probes])
+        # the window predictions of the members feed only the window fitness; Eq. 4 (the
+        # paper's) needs none, so, as in terralearn, only the evidence probes are chained
+        M = 0 if c.fitness == "paper" else P
+        thetas = np.concatenate([np.repeat(self.dyn[:M], W, axis=0), probes])
         first_start = np.concatenate(
-            [np.tile(chain[-W - 2 : -2], (P, 1)), np.repeat(chain[-3:-2], 5, 0)]
+            [np.tile(chain[-W - 2 : -2], (M, 1)), np.repeat(chain[-3:-2], 5, 0)]
         )
         first_action = np.concatenate(
-            [np.tile(applied_to[-W - 1 : -1], (P, 1)), np.repeat(applied_to[-2:-1], 5, 0)]
+            [np.tile(applied_to[-W - 1 : -1], (M, 1)), np.repeat(applied_to[-2:-1], 5, 0)]
         )
         first = self.model.predict(thetas, first_start, first_action)
         second_start = np.concatenate(
-            [np.tile(self.history[-W - 1 : -1], (P, 1)), np.repeat(self.history[-2:-1], 5, 0)]
+            [np.tile(self.history[-W - 1 : -1], (M, 1)), np.repeat(self.history[-2:-1], 5, 0)]
         )
         second_start[:, [2, 3, 5]] = np.where(
             np.isfinite(first[:, [2, 3, 5]]), first[:, [2, 3, 5]], second_start[:, [2, 3, 5]]
         )
         second_action = np.concatenate(
-            [np.tile(applied_to[-W:], (P, 1)), np.repeat(applied_to[-1:], 5, 0)]
+            [np.tile(applied_to[-W:], (M, 1)), np.repeat(applied_to[-1:], 5, 0)]
         )
         predictions = self.model.predict(thetas, second_start, second_action)
         # Eq. 4 (m = 1): from the estimate one step back with the applied action
@@ -290,7 +293,7 @@ class NumpyLearner:
         self.dyn_fit = np.where(np.isfinite(q), q, np.inf)
         theta_best = self.dyn[np.argmin(self.dyn_fit)]
         # evidence on the newest transition
-        probe = predictions[P * W :]
+        probe = predictions[M * W :]
         target = est[[0, 1, 4]]
         r = target[None] - probe[:, [0, 1, 4]]
         r[:, 2] = wrap(r[:, 2])

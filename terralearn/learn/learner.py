@@ -462,11 +462,15 @@ class Learner(eqx.Module):
             preds = two_leg(jnp.repeat(members, W, axis=0), members.shape[0], 0)
             return dynamics_fitness(members, preds.reshape(members.shape[0], W, -1))
 
-        predictions = two_leg(
-            jnp.concatenate([jnp.repeat(members, W, axis=0), probes], axis=0), P, n_probe
-        )
-        probe_predictions = predictions[P * W :]
-        q = dynamics_fitness(members, predictions[: P * W].reshape(P, W, -1))
+        if c.fitness == "paper":  # Eq. 4 needs no window predictions: only the probes
+            probe_predictions = two_leg(probes, 0, n_probe)
+            q = dynamics_fitness(members, None)
+        else:
+            predictions = two_leg(
+                jnp.concatenate([jnp.repeat(members, W, axis=0), probes], axis=0), P, n_probe
+            )
+            probe_predictions = predictions[P * W :]
+            q = dynamics_fitness(members, predictions[: P * W].reshape(P, W, -1))
         dyn_state = self.dynamics_population.tell(dyn_state, q)
         theta_best = dyn_state.best
 
@@ -662,6 +666,18 @@ class OnlineLearner(eqx.Module):
 
     learner: Learner
     scenario: Scenario
+
+    def compiled_step(self):
+        """``step`` compiled with the learner and scenario as constants: a call passes only
+        the state, the measurement and the time (less dispatch work per control period
+        than ``equinox.filter_jit(self.step)``, which flattens the whole learner)."""
+        dynamic, static = eqx.partition(self, eqx.is_array)
+
+        @jax.jit
+        def step(state, measurement, time):
+            return eqx.combine(dynamic, static).step(state, measurement, time)
+
+        return step
 
     def init(self, key: Key, measurement):
         key_controller, _ = jax.random.split(key)

@@ -66,6 +66,20 @@ def test_online_mode_gives_the_batch_numbers(icy_run):
     np.testing.assert_allclose(actions, np.asarray(result.trace.action[:50]), atol=1e-4)
 
 
+def test_compiled_step_gives_the_filter_jit_actions(icy_run):
+    scenario, learner, result = icy_run
+    online = OnlineLearner(learner=learner, scenario=scenario)
+    steps = (eqx.filter_jit(online.step), online.compiled_step())
+    z = result.trace.measurement[:30]
+    states = [online.init(jax.random.key(7), z[0]) for _ in steps]
+    for k in range(30):
+        actions = []
+        for i, step in enumerate(steps):
+            states[i], action, _ = step(states[i], z[k], jnp.asarray(k * 0.2))
+            actions.append(np.asarray(action))
+        np.testing.assert_allclose(actions[0], actions[1], atol=1e-4)
+
+
 def test_nan_measurement_does_not_corrupt_populations(icy_run):
     scenario, learner, result = icy_run
     online = OnlineLearner(learner=learner, scenario=scenario)

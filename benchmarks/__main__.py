@@ -1,0 +1,218 @@
+"""All of issue 6's benchmarks in one command: ``python -m benchmarks`` (or ``make bench``).
+
+Each part runs in its own process: online latency and memory pinned to one core (the
+rover's case), batch throughput and identification on every core this machine allows.
+Writes ``benchmarks/RESULTS.md`` and two plots beside it; prints the report.
+Options: ``--quick`` (smaller grids, for a smoke run), ``--out FILE``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).parent
+PAPER_STEP_MS, PAPER_STEP_STD, PAPER_TOTAL_S = 330.0, 123.0, 1244.1
+
+
+def _part(module: str, one_core: bool, env: dict) -> tuple[object, float]:
+    with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
+        path = f.name
+    preexec = None
+    if one_core and hasattr(os, "sched_setaffinity"):
+        core = min(os.sched_getaffinity(0))
+
+        def preexec():
+            os.sched_setaffinity(0, {core})
+
+    start = time.perf_counter()
+    subprocess.run(
+        [sys.executable, "-m", f"benchmarks.{module}", path],
+        check=True,
+        cwd=HERE.parent,
+        preexec_fn=preexec,
+        env=env,
+    )
+    wall = time.perf_counter() - start
+    with open(path) as f:
+        data = json.load(f)
+    os.unlink(path)
+    return data, wall
+
+
+def _plots(latency, throughput, out_dir: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = []
+    sizes = sorted(int(k) for k in latency["sizes"])
+    figure, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(sizes, [latency["sizes"][str(s)]["median_ms"] for s in sizes], "o-", label="median")
+    ax.plot(sizes, [latency["sizes"][str(s)]["p99_ms"] for s in sizes], "s--", label="p99")
+    ax.axhline(PAPER_STEP_MS, color="k", ls=":", label="paper (MATLAB), population 8")
+    ax.set(
+        xscale="log",
+        yscale="log",
+        xlabel="population size (each of the two)",
+        ylabel="online step [ms]",
+        title="Learner step vs population size (one core)",
+    )
+    ax.legend(fontsize=8)
+    figure.savefig(out_dir / "latency_vs_population.png", dpi=110, bbox_inches="tight")
+    names.append("latency_vs_population.png")
+    figure, ax = plt.subplots(figsize=(6, 3.5))
+    batches = [r["batch"] for r in throughput]
+    ax.plot(batches, [r["experiments_per_s"] for r in throughput], "o-")
+    ax.set(
+        xscale="log",
+        yscale="log",
+        xlabel="batch size (rovers)",
+        ylabel="10-lap learner experiments / s",
+        title="Batch throughput (all cores)",
+    )
+    figure.savefig(out_dir / "throughput_vs_batch.png", dpi=110, bbox_inches="tight")
+    names.append("throughput_vs_batch.png")
+    plt.close("all")
+    return names
+
+
+def _report(results, walls, plots, machine) -> list[str]:
+    from .identification import table as identification_table
+
+    lat, thr, mem, ide = (results[k] for k in ("latency", "throughput", "memory", "identification"))
+    paper, numpy_row = lat["paper"], lat["numpy_paper"]
+    lines = [
+        "# Benchmarks against established peers (issue 6)",
+        "",
+        "Command: `python -m benchmarks` (all parts; `make bench` runs the same).  ",
+        f"Date: {datetime.date.today().isoformat()}. Machine: {machine}.  ",
+        "Wall time of each part: "
+        + ", ".join(f"{k} {v:.0f} s" for k, v in walls.items())
+        + f" (total {sum(walls.values()):.0f} s).",
+        "",
+        "## 1. Online step latency (one core, after compilation)",
+        "",
+        "`python -m benchmarks.latency OUT.json` pinned to one core. One Python call per control "
+        "period on replayed measurements of a baseline drive (paper scenario).",
+        "",
+        "| implementation | configuration | steps | compile [s] | median [ms] | p99 [ms] | max [ms] |",
+        "|---|---|---|---|---|---|---|",
+    ]
+
+    def row(name, config, r):
+        return (
+            f"| {name} | {config} | {r['steps']} | {r['compile_s']:.1f} | {r['median_ms']:.2f} "
+            f"| {r['p99_ms']:.2f} | {r['max_ms']:.2f} |"
+        )
+
+    lines += [
+        row("terralearn (JAX)", "paper (Table 2)", paper),
+        row("NumPy, same step (`benchmarks/numpy_learner.py`)", "paper (Table 2)", numpy_row),
+        row("terralearn (JAX)", "default (window fitness)", lat["default"]),
+        "",
+        f"terralearn's step is {numpy_row['median_ms'] / paper['median_ms']:.0f}x faster than the "
+        f"NumPy implementation of the same step (medians) and "
+        f"{PAPER_STEP_MS / paper['median_ms']:.0f}x faster than the paper's "
+        f"{PAPER_STEP_MS:.0f} +- {PAPER_STEP_STD:.0f} ms (MATLAB, Table 5). Target: median <= 1 ms "
+        f"({'met' if paper['median_ms'] <= 1.0 else 'not met'}: {paper['median_ms']:.2f} ms).",
+        "",
+        "Growth with population size (both populations; paper configuration otherwise) and with the "
+        "control horizon n:",
+        "",
+        "| population | median [ms] | p99 [ms] |",
+        "|---|---|---|",
+    ]
+    for size, r in sorted(lat["sizes"].items(), key=lambda kv: int(kv[0])):
+        lines.append(f"| {size} | {r['median_ms']:.2f} | {r['p99_ms']:.2f} |")
+    lines += ["", "| horizon n | median [ms] | p99 [ms] |", "|---|---|---|"]
+    for horizon, r in sorted(lat["horizons"].items(), key=lambda kv: int(kv[0])):
+        lines.append(f"| {horizon} | {r['median_ms']:.2f} | {r['p99_ms']:.2f} |")
+    lines += [
+        "",
+        "## 2. Batch throughput (all cores)",
+        "",
+        "`python -m benchmarks.throughput OUT.json`: the learner (default configuration) in the "
+        "compiled closed loop, vmapped over rovers, 50 control periods timed (best of 2) after "
+        "compilation; a 10-lap experiment counted as 2,423 periods.",
+        "",
+        "| rovers | compile [s] | wall for 50 periods [s] | rover-periods / s | 10-lap experiments / s |",
+        "|---|---|---|---|---|",
+    ]
+    for r in thr:
+        lines.append(
+            f"| {r['batch']} | {r['compile_s']:.1f} | {r['wall_s']:.3f} | "
+            f"{r['rover_steps_per_s']:.0f} | {r['experiments_per_s']:.3f} |"
+        )
+    best = max(thr, key=lambda r: r["experiments_per_s"])
+    lines += [
+        "",
+        f"Best: {best['experiments_per_s']:.3f} experiments/s at {best['batch']} rovers (target: 20; "
+        f"{'met' if best['experiments_per_s'] >= 20 else 'not met'}). No GPU on this machine.",
+        "",
+        "## 3. Identification against established libraries",
+        "",
+        "`python -m benchmarks.identification OUT.json`: one logged baseline drive per noise level, "
+        "one objective for all (the learner's one-step pose prediction error with model-carried "
+        "velocities, `benchmarks/identification.py`); budgets of 400 evaluations (50 x 8) for the "
+        "population methods. Errors relative to the truth (mu_s = 5, mu_w = 1); the CRB row is "
+        "the bound's relative standard deviation on the same data.",
+        "",
+        *identification_table(ide),
+        "",
+        "## 4. Memory over a one-hour online run (one core)",
+        "",
+        "`python -m benchmarks.memory OUT.json`: resident set size while the online learner "
+        "(default configuration) steps through 18,000 control periods (3,600 s simulated).",
+        "",
+        "| simulated time [s] | RSS [MiB] |",
+        "|---|---|",
+    ]
+    lines += [f"| {t:.0f} | {m:.1f} |" for t, m in mem]
+    values = [m for _, m in mem]
+    lines += [
+        "",
+        f"Growth from the first sample after warm-up to the end: {values[-1] - values[1]:+.1f} MiB.",
+        "",
+        "## Plots",
+        "",
+        *[f"![{p}]({p})" for p in plots],
+    ]
+    return lines
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(prog="python -m benchmarks")
+    parser.add_argument("--out", default=str(HERE / "RESULTS.md"))
+    args = parser.parse_args(argv)
+    from .bench_sim import _machine
+
+    env = dict(os.environ)
+    env.setdefault("JAX_COMPILATION_CACHE_DIR", str(HERE.parent / ".cache" / "jax"))
+    results, walls = {}, {}
+    for name, one_core in (
+        ("latency", True),
+        ("throughput", False),
+        ("identification", False),
+        ("memory", True),
+    ):
+        print(f"benchmarks: {name} ...", file=sys.stderr, flush=True)
+        results[name], walls[name] = _part(name, one_core, env)
+    out = Path(args.out)
+    plots = _plots(results["latency"], results["throughput"], out.parent)
+    text = "\n".join(_report(results, walls, plots, _machine())) + "\n"
+    out.write_text(text)
+    (out.parent / "RESULTS.json").write_text(json.dumps(results, indent=1))
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
