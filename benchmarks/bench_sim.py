@@ -1,6 +1,6 @@
 """Simulator speed: closed-loop baseline, one rover and batches (issue 2, "Speed").
 
-Run: ``make bench`` (pins one core with ``taskset -c 0`` when available), or
+Run: ``make bench-sim`` (pins one core with ``taskset -c 0`` when available), or
 ``python -m benchmarks.bench_sim [--repeats N] [--batch-steps S] [--out FILE]``.
 
 Compile time is reported apart from run time; run times are medians (and 10th/90th
@@ -73,7 +73,7 @@ def main(argv=None):
     lines = [
         "# Simulator speed",
         "",
-        "Command: `make bench` (`taskset -c 0 python -m benchmarks.bench_sim`).",
+        "Command: `make bench-sim` (`taskset -c 0 python -m benchmarks.bench_sim`).",
         "",
         f"Machine: {_machine()}",
         "",
