@@ -108,7 +108,11 @@ def main(argv=None):
     parser.add_argument("--set", default="{}", help="JSON of LearnerConfig overrides")
     args = parser.parse_args(argv)
     config = LearnerConfig.paper() if args.paper_mode else LearnerConfig()
-    config = dataclasses.replace(config, **json.loads(args.set))
+    overrides = {
+        k: jnp.asarray(v, float) if isinstance(v, list) else v
+        for k, v in json.loads(args.set).items()
+    }
+    config = dataclasses.replace(config, **overrides)
     names = args.terrains.split(",")
     table = {name: evaluate(name, TERRAINS[name], args.seeds, args.laps, config) for name in names}
     keys = list(next(iter(table.values())))

@@ -83,6 +83,8 @@ class LearnerConfig(eqx.Module):
         identification).
     control_starts : the control fitness averages over this many recent start states
         (1: the paper's, from the current state only).
+    gain_smoothing_time : time constant [s] of a first-order filter between the control
+        population's best gains and the gains that act (0: the best acts, the paper's).
     """
 
     dynamics_size: int = eqx.field(static=True, default=8)
@@ -116,6 +118,7 @@ class LearnerConfig(eqx.Module):
     identifiable_rel_width: float = 0.05
     evidence_forgetting: float = 0.995
     evidence_weight: float = 1.0
+    gain_smoothing_time: float = 0.0
 
     @classmethod
     def paper(cls) -> LearnerConfig:
@@ -161,6 +164,7 @@ class LearnerState(eqx.Module):
     first_switch_time: Float[Array, ""]
     switches: Int[Array, ""]
     steps: Int[Array, ""]
+    acting_gains: Float[Array, " G"]  # the gains that act (smoothed GA best; NaN at start)
 
 
 class LearnerInfo(eqx.Module):
@@ -169,7 +173,8 @@ class LearnerInfo(eqx.Module):
     acted: Int[Array, ""]
     model_best: Float[Array, " D"]  # the GA's best dynamics member this step
     estimates: Estimates
-    gains: Float[Array, " G"]
+    gains: Float[Array, " G"]  # the control population's best this step
+    acting_gains: Float[Array, " G"]  # the gains the learned policy acts with
     prediction_error: Float[Array, ""]
     tracking_error: Float[Array, ""]
     dynamics_fitness: Float[Array, ""]
@@ -289,6 +294,7 @@ class Learner(eqx.Module):
             first_switch_time=jnp.asarray(jnp.nan),
             switches=jnp.zeros((), jnp.int32),
             steps=jnp.zeros((), jnp.int32),
+            acting_gains=jnp.full(self.policy.lower.shape, jnp.nan),
         )
 
     # ------------------------------------------------------------ estimates
@@ -555,6 +561,15 @@ class Learner(eqx.Module):
             state.control, jax.vmap(control_fitness)(state.control.members)
         )
         theta_k = ctrl_state.best
+        # the acting gains follow the GA's best through a first-order filter (time constant
+        # gain_smoothing_time; 0: the best acts directly, the paper's)
+        beta = jnp.clip(ctx.dt / jnp.maximum(c.gain_smoothing_time, 1e-9), 0.0, 1.0)
+        previous = state.acting_gains
+        acting_gains = jnp.where(
+            jnp.all(jnp.isfinite(previous)) & jnp.all(jnp.isfinite(theta_k)),
+            previous + beta * (theta_k - previous),
+            theta_k,
+        )
         tracking_now = jnp.sqrt(
             jnp.maximum(ctrl_state.best_fitness - jnp.sum(c.gain_weights * theta_k**2), 0.0)
         )
@@ -567,7 +582,7 @@ class Learner(eqx.Module):
             jnp.abs(observation.distance) > c.fallback_distance
         )
         active = jnp.where(state.learned_active, ~fallback, ready & ~fallback)
-        learned_action = self.policy.action(theta_k, obs_learner)
+        learned_action = self.policy.action(acting_gains, obs_learner)
         baseline_action = baseline_policy(self.baseline, observation)
         action = jnp.where(
             active & jnp.all(jnp.isfinite(learned_action)), learned_action, baseline_action
@@ -629,12 +644,14 @@ class Learner(eqx.Module):
             first_switch_time=first_switch,
             switches=state.switches + switched.astype(jnp.int32),
             steps=state.steps + 1,
+            acting_gains=acting_gains,
         )
         info = LearnerInfo(
             acted=acted,
             model_best=theta_best,
             estimates=estimates,
             gains=theta_k,
+            acting_gains=acting_gains,
             prediction_error=prediction_error,
             tracking_error=tracking_error,
             dynamics_fitness=dyn_state.best_fitness,

@@ -1,6 +1,7 @@
 """The learner in the closed loop: identification, NaN robustness, determinism, online =
 batch, interpretability (issue 3, Tests)."""
 
+import dataclasses
 import math
 
 import equinox as eqx
@@ -12,7 +13,7 @@ import pytest
 from terralearn import Scenario
 from terralearn.experiment import simulate
 from terralearn.experiment.learner_run import online_step_times
-from terralearn.learn import Learner, OnlineLearner
+from terralearn.learn import Learner, LearnerConfig, OnlineLearner
 
 STEPS = 300  # 60 s
 
@@ -148,3 +149,20 @@ def test_several_generations_per_control_step():
     assert not np.array_equal(v1, v3)  # the extra generations change the search
     # and it still learns mu_w on the paper scenario within 16 s
     assert float(v3[-1, 1]) == pytest.approx(1.0, rel=0.05)
+
+
+@pytest.mark.parametrize("smoothing", [0.0, 2.0])
+def test_acting_gains_follow_the_best_through_a_first_order_filter(smoothing):
+    scenario = Scenario.paper()
+    config = dataclasses.replace(LearnerConfig(), gain_smoothing_time=smoothing)
+    learner = Learner.for_scenario(scenario, config)
+    trace = simulate(scenario, learner, jax.random.key(3), jnp.asarray(1.0), 40).trace
+    best = np.asarray(trace.controller.gains)
+    acting = np.asarray(trace.controller.acting_gains)
+    np.testing.assert_array_equal(acting[0], best[0])
+    beta = 1.0 if smoothing == 0 else float(scenario.dt) / smoothing
+    np.testing.assert_allclose(
+        acting[1:], acting[:-1] + beta * (best[1:] - acting[:-1]), rtol=1e-5, atol=1e-5
+    )
+    if smoothing:
+        assert np.abs(np.diff(acting, axis=0)).max() < np.abs(np.diff(best, axis=0)).max()
