@@ -89,7 +89,7 @@ def learner_summary(
     out["switch_time_s"] = float(times[switch[0]]) if switch.size else float("nan")
     out["switches"] = int(np.sum(np.diff(acted) != 0))
     out["learned_fraction"] = float(np.mean(acted == 1))
-    gains = np.asarray(info.gains[n - 1])
+    gains = np.asarray(info.acting_gains[n - 1])
     out["K"] = np.asarray(learner.policy.gains(gains)).tolist()
     out["equations"] = learner.model_equations(result.controller_state)
     return out

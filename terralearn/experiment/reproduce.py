@@ -130,7 +130,7 @@ def _trace_table(controller: str, seed: int, result, step_times, learner=None) -
             column[f"{name}_low"] = np.asarray(est.low[:n, i])
             column[f"{name}_high"] = np.asarray(est.high[:n, i])
             column[f"{name}_identifiable"] = np.asarray(est.identifiable[:n, i])
-        gains = np.asarray(jax.vmap(learner.policy.gains)(trace.controller.gains[:n]))
+        gains = np.asarray(jax.vmap(learner.policy.gains)(trace.controller.acting_gains[:n]))
         for r in range(gains.shape[1]):
             for c in range(gains.shape[2]):
                 column[f"K_{r}{c}"] = gains[:, r, c]

@@ -662,12 +662,19 @@ class Learner(eqx.Module):
     # -------------------------------------------------------------- printing
     def model_equations(self, state: LearnerState) -> str:
         """The learned model as physics, with intervals and identifiability, and the gain
-        matrix with named rows and columns."""
+        matrix that acts (the control population's best unless ``gain_smoothing_time``)
+        with named rows and columns."""
         est = self.estimates(state)
         return (
             self.model.equations(est.value, est.low, est.high, est.identifiable)
             + "\n"
-            + self.policy.equations(state.control.best)
+            + self.policy.equations(
+                jnp.where(
+                    jnp.all(jnp.isfinite(state.acting_gains)),
+                    state.acting_gains,
+                    state.control.best,
+                )
+            )
         )
 
 
