@@ -42,7 +42,18 @@ from .network_run import train_network
 from .run import baseline_controller, default_steps, simulate, summary
 
 CONTROLLERS = ("baseline", "ga", "nn")
-_PACKAGES = ("terralearn", "jax", "jaxlib", "numpy", "scipy", "equinox", "optax", "pyarrow")
+_PACKAGES = (
+    "terralearn",
+    "jax",
+    "jaxlib",
+    "numpy",
+    "scipy",
+    "equinox",
+    "optax",
+    "pyarrow",
+    "matplotlib",
+    "tqdm",
+)
 
 
 class Interrupted(Exception):

@@ -566,7 +566,9 @@ class Learner(eqx.Module):
         beta = jnp.clip(ctx.dt / jnp.maximum(c.gain_smoothing_time, 1e-9), 0.0, 1.0)
         previous = state.acting_gains
         acting_gains = jnp.where(
-            jnp.all(jnp.isfinite(previous)) & jnp.all(jnp.isfinite(theta_k)),
+            (c.gain_smoothing_time > 0)
+            & jnp.all(jnp.isfinite(previous))
+            & jnp.all(jnp.isfinite(theta_k)),
             previous + beta * (theta_k - previous),
             theta_k,
         )
