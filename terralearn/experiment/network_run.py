@@ -27,6 +27,22 @@ def train_network(
     return comparator, diagnostics
 
 
+def network_summary(
+    comparator: neural.NetworkComparator, training: dict | None, seed: int, laps: int, result, wall
+) -> dict:
+    """The ``terralearn run --controller nn`` keys of one (unbatched) network result."""
+    training = training or {}
+    out = summary("nn", seed, laps, result.metrics, wall)
+    out["T_c"] = 0.0
+    out["T_c_control"] = comparator.exploration_time_s
+    out["T_c_dynamics"] = float("nan")  # the network learns no dynamics model
+    out["exploration_sim_s"] = comparator.exploration_time_s
+    out["training_samples"] = comparator.samples
+    out["train_wall_s"] = training.get("train_wall_s", 0.0)
+    out["train_seed"] = training.get("train_seed")
+    return out
+
+
 def run_network(
     scenario: Scenario,
     seed: int,
@@ -41,15 +57,7 @@ def run_network(
     simulated time of stage 1 (as the paper's Table 6)."""
     controller = comparator.controller()
     result, wall = timed_simulate(scenario, controller, seed, laps)
-    out = summary("nn", seed, laps, result.metrics, wall)
-    out["T_c"] = 0.0
-    out["T_c_control"] = comparator.exploration_time_s
-    out["T_c_dynamics"] = float("nan")  # the network learns no dynamics model
-    out["exploration_sim_s"] = comparator.exploration_time_s
-    out["training_samples"] = comparator.samples
-    training = training or {}
-    out["train_wall_s"] = training.get("train_wall_s", 0.0)
-    out["train_seed"] = training.get("train_seed")
+    out = network_summary(comparator, training, seed, laps, result, wall)
     if time_online:
         n = int(np.sum(np.asarray(result.trace.active)))
         key = jax.random.key(seed)

@@ -38,7 +38,7 @@ from .._io import atomic_write
 from ..learn import Learner
 from .config import ExperimentConfig
 from .learner_run import learner_online_summary, learner_summary, online_step_times
-from .network_run import train_network
+from .network_run import network_summary, train_network
 from .run import baseline_controller, default_steps, simulate, summary
 
 CONTROLLERS = ("baseline", "ga", "nn")
@@ -248,16 +248,7 @@ def run_experiment(config: ExperimentConfig, work: Path, progress=None) -> list[
     results, wall = _batch(scenario, controller, seeds, laps)
 
     def summarise_network(seed, result, wall):
-        out = summary("nn", seed, laps, result.metrics, wall)
-        out.update(
-            T_c=0.0,
-            T_c_control=comparator.exploration_time_s,
-            exploration_sim_s=comparator.exploration_time_s,
-            train_wall_s=training["train_wall_s"],
-            train_seed=config.run.train_seed,
-            training_samples=comparator.samples,
-        )
-        return out
+        return network_summary(comparator, training, seed, laps, result, wall)
 
     finish("nn", controller, results, wall, summarise_network)
     return runs

@@ -295,8 +295,7 @@ def _random_start(key: Key, scenario: Scenario, config: NetworkConfig):
 
 
 @eqx.filter_jit
-def _explore(scenario: Scenario, config_arrays, key: Key, episodes: int, steps: int):
-    config = config_arrays
+def _explore(scenario: Scenario, config: NetworkConfig, key: Key, episodes: int, steps: int):
     low, high = _action_box(scenario, config)
     walk = RandomWalkController(
         step_std=jnp.array([config.steer_step, config.wheel_rate_step]), low=low, high=high
