@@ -28,13 +28,13 @@ import jax.numpy as jnp
 
 def projected_gauss_seidel(W, w_v, bound, sigma, sweeps: int):
     """Projected Gauss-Seidel on Python lists of scalars (``W[i][j]``, ``w_v[i]``,
-    ``bound[i]``, ``sigma[i]``). Working on scalars with static indices lets XLA fuse the
-    whole unrolled solve, which matters when it is vmapped over many rovers."""
+    ``bound[i]``, ``sigma[i]``). Working on scalars with static indices keeps the unrolled
+    solve free of gathers and scatters (one fused kernel per update on the CPU), which
+    matters when it is vmapped over many rovers."""
     n = len(sigma)
     sigma = list(sigma)
-    inv_diag = [1.0 / W[i][i] for i in range(n)]
     for _ in range(sweeps):
         for i in range(n):
             residual = w_v[i] + sum(W[i][j] * sigma[j] for j in range(n))
-            sigma[i] = jnp.clip(sigma[i] - residual * inv_diag[i], -bound[i], bound[i])
+            sigma[i] = jnp.clip(sigma[i] - residual / W[i][i], -bound[i], bound[i])
     return sigma

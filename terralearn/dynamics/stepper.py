@@ -84,7 +84,8 @@ class MoreauStepper(eqx.Module):
         """One substep of length ``h`` [s] (see the module docstring).
 
         Written on scalars (Python lists of 0-d arrays): the 3 x 3 and 4 x 4 algebra is
-        expanded so that, vmapped over many rovers, XLA fuses it into a few kernels.
+        expanded so that, vmapped over many rovers, XLA fuses it into vector kernels
+        (54 per substep on the CPU; ``benchmarks/bench_stepper.py`` counts them).
         ``state`` is ``(x, y, vx, vy, psi, omega)`` and ``sigma`` the 4 Coulomb forces of
         the previous substep (warm start); ``steer`` optionally ``(cos phi, sin phi)``,
         precomputed once per control period, and ``heading`` optionally
@@ -97,12 +98,12 @@ class MoreauStepper(eqx.Module):
         omega_w = action[1]
         steer = (jnp.cos(action[0]), jnp.sin(action[0])) if steer is None else steer
         terrain = physics.terrain.sample(jnp.stack([x, y]), time)
-        loads = normal_loads(vehicle, terrain, physics.gravity, psi)
+        c, s = (jnp.cos(psi), jnp.sin(psi)) if heading is None else heading
+        loads = normal_loads(vehicle, terrain, physics.gravity, psi, sin_psi=s)
         mu = [terrain.mu_w, terrain.mu_s, terrain.mu_w, terrain.mu_s]
         normal = [loads[0], loads[0], loads[1], loads[1]]
         bound = [mu[i] * normal[i] for i in range(4)]
         a, b = vehicle.cg_to_rear, vehicle.cg_to_front
-        c, s = (jnp.cos(psi), jnp.sin(psi)) if heading is None else heading
         cos_phi, sin_phi = steer
         cw, sw = c * cos_phi - s * sin_phi, s * cos_phi + c * sin_phi  # angle of w1: psi + phi
         rows = [  # contact Jacobian J (rear b1, rear b2, front w1, front w2)
@@ -128,7 +129,13 @@ class MoreauStepper(eqx.Module):
         H_inv = _symmetric_inverse_3x3(H[0][0], H[0][1], H[0][2], H[1][1], H[1][2], H[2][2])
         u_v = [sum(H_inv[p][q] * rhs[q] for q in range(3)) for p in range(3)]
         G = [[h * sum(H_inv[p][q] * r[q] for q in range(3)) for p in range(3)] for r in rows]
-        W = [[sum(rows[i][p] * G[j][p] for p in range(3)) for j in range(4)] for i in range(4)]
+        # Delassus matrix W = J G^T, symmetric: the upper triangle, mirrored
+        upper = {
+            (i, j): sum(rows[i][p] * G[j][p] for p in range(3))
+            for i in range(4)
+            for j in range(i, 4)
+        }
+        W = [[upper[min(i, j), max(i, j)] for j in range(4)] for i in range(4)]
         w_v = [sum(rows[i][p] * u_v[p] for p in range(3)) - v_rim[i] for i in range(4)]
         sigma = projected_gauss_seidel(W, w_v, bound, sigma, self.sweeps)
         u = [u_v[p] + sum(sigma[i] * G[i][p] for i in range(4)) for p in range(3)]

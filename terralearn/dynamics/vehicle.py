@@ -69,7 +69,7 @@ class Vehicle(eqx.Module):
 
 
 def normal_loads(
-    vehicle: Vehicle, terrain: TerrainSample, gravity: Scalar, psi: Scalar
+    vehicle: Vehicle, terrain: TerrainSample, gravity: Scalar, psi: Scalar, sin_psi=None
 ) -> Float[Array, "2"]:
     """Normal forces ``|F_pb3|, |F_cb3|`` on the rear and front wheel [N].
 
@@ -79,10 +79,12 @@ def normal_loads(
     ``N_c = (a m g cos(delta) + h F_g1) / L`` with ``F_g1 = -m g sin(delta) sin(psi)``.
     Facing uphill moves load to the rear wheel. Loads are clipped at 0 (no wheel lift-off
     model; both wheels stay in contact, Appendix simplification 6).
+    ``sin_psi`` optionally gives ``sin(psi)`` precomputed (the stepper carries it).
     """
     m, a, h = vehicle.mass, vehicle.cg_to_rear, vehicle.cg_height
     weight_normal = m * gravity * jnp.cos(terrain.slope)
-    weight_along_b1 = -m * gravity * jnp.sin(terrain.slope) * jnp.sin(psi)
+    sin_psi = jnp.sin(psi) if sin_psi is None else sin_psi
+    weight_along_b1 = -m * gravity * jnp.sin(terrain.slope) * sin_psi
     front = jnp.clip(
         (a * weight_normal + h * weight_along_b1) / vehicle.wheelbase, 0.0, weight_normal
     )

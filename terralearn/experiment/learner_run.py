@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import time
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,7 +22,7 @@ def online_step_times(controller, scenario: Scenario, key, measurements) -> np.n
     controller (the learner, the baseline, the network); the step includes the
     estimator and the observation, as on a rover."""
     online = OnlineLearner(learner=controller, scenario=scenario)
-    step = eqx.filter_jit(online.step)
+    step = online.compiled_step()  # what a rover calls: the controller compiled as constants
     state = online.init(key, measurements[0])
     # compile: the state returned by a step can differ from init's in weak types, so two
     # warm-up calls compile both signatures before anything is timed

@@ -34,6 +34,12 @@ def paper_dynamics_fitness(model, context, theta, start, actions, target, weight
         return model.predict(theta, state, action, context), None
 
     predicted, _ = jax.lax.scan(body, start, actions)
+    return state_fitness(predicted, target, weights)
+
+
+def state_fitness(predicted, target, weights):
+    """Eq. 4's score of a propagated state: ``w_s . |s_k - s_hat_k|^2`` (+inf if not
+    finite)."""
     q = jnp.sum(weights * state_error(predicted, target) ** 2)
     return jnp.where(jnp.isfinite(q), q, jnp.inf)
 

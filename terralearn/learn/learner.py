@@ -165,6 +165,10 @@ class LearnerState(eqx.Module):
     switches: Int[Array, ""]
     steps: Int[Array, ""]
     acting_gains: Float[Array, " G"]  # the gains that act (smoothed GA best; NaN at start)
+    # paper mode's pipelined probes: centre, step and first-leg predictions for the next step
+    probe_center: Float[Array, " D"]
+    probe_step: Float[Array, " D"]
+    probe_first_leg: Float[Array, "R 6"]
 
 
 class LearnerInfo(eqx.Module):
@@ -295,6 +299,9 @@ class Learner(eqx.Module):
             switches=jnp.zeros((), jnp.int32),
             steps=jnp.zeros((), jnp.int32),
             acting_gains=jnp.full(self.policy.lower.shape, jnp.nan),
+            probe_center=jnp.zeros((D,)),
+            probe_step=jnp.ones((D,)),
+            probe_first_leg=jnp.zeros((2 * D + 1, 6)),
         )
 
     # ------------------------------------------------------------ estimates
@@ -395,9 +402,13 @@ class Learner(eqx.Module):
         # window is silent
         theta_prev = state.dynamics.best
         step_size = 1e-2 * jnp.maximum(jnp.abs(theta_prev), 0.1)
-        probes = theta_prev + jnp.concatenate(
-            [jnp.zeros((1, D)), jnp.diag(step_size), -jnp.diag(step_size)], axis=0
-        )
+
+        def probes_around(center, step):
+            return center + jnp.concatenate(
+                [jnp.zeros((1, D)), jnp.diag(step), -jnp.diag(step)], axis=0
+            )
+
+        probes = probes_around(theta_prev, step_size)
         n_probe = 2 * D + 1
         predict = jax.vmap(self.model.predict, (0, 0, 0, None))
         chain_valid = valid[-W - 2 : -2]
@@ -468,14 +479,57 @@ class Learner(eqx.Module):
             preds = two_leg(jnp.repeat(members, W, axis=0), members.shape[0], 0)
             return dynamics_fitness(members, preds.reshape(members.shape[0], W, -1))
 
+        def paper_and_probes():
+            """Eq. 4 for every member (``m`` steps from the estimate ``m`` steps back) and
+            the probes, in one batched model call (``m = 1``). The probes' two-leg chain
+            is pipelined: their second leg runs now from the first leg computed at the
+            previous step (with that step's probes), and the first leg of the next step's
+            probes runs beside it. The linearisation point therefore lags one generation
+            (docs/learner.md section 12)."""
+            m = c.dynamics_horizon
+            probes_now = probes_around(state.probe_center, state.probe_step)
+            first_leg = state.probe_first_leg
+            ok = chain_valid[-1] & jnp.all(jnp.isfinite(first_leg), axis=1, keepdims=True)
+            last = jnp.repeat(starts[-1][None], n_probe, 0)
+            probe_start = jnp.where(
+                ok, last.at[:, jnp.array([2, 3, 5])].set(first_leg[:, jnp.array([2, 3, 5])]), last
+            )
+            thetas = jnp.concatenate([members, probes_now, probes])
+            rows = jnp.concatenate(
+                [
+                    jnp.tile(history[-1 - m], (P, 1)),
+                    probe_start,
+                    jnp.repeat(chain_starts[-2][None], n_probe, 0),
+                ]
+            )
+            acts = jnp.concatenate(
+                [
+                    jnp.repeat(applied_to[-m][None], P, 0),
+                    jnp.repeat(applied_to[-1][None], 2 * n_probe, 0),
+                ]
+            )
+            out = predict(thetas, rows, acts, ctx)
+            member_state = out[:P]
+            for i in range(1, m):
+                member_state = predict(
+                    members, member_state, jnp.repeat(applied_to[i - m][None], P, 0), ctx
+                )
+            q = jax.vmap(fit.state_fitness, (0, None, None))(
+                member_state, estimate, c.state_weights
+            )
+            q = jnp.where(jnp.all(valid[-1 - m :]), q, 0.0)
+            return q, out[P : P + n_probe], out[P + n_probe :]
+
         if c.fitness == "paper":  # Eq. 4 needs no window predictions: only the probes
-            probe_predictions = two_leg(probes, 0, n_probe)
-            q = dynamics_fitness(members, None)
+            q, probe_predictions, probe_first_leg = paper_and_probes()
+            lin_center, lin_step = state.probe_center, state.probe_step
         else:
             predictions = two_leg(
                 jnp.concatenate([jnp.repeat(members, W, axis=0), probes], axis=0), P, n_probe
             )
             probe_predictions = predictions[P * W :]
+            probe_first_leg = state.probe_first_leg  # unused: the chain runs within the step
+            lin_center, lin_step = theta_prev, step_size
             q = dynamics_fitness(members, predictions[: P * W].reshape(P, W, -1))
         dyn_state = self.dynamics_population.tell(dyn_state, q)
         theta_best = dyn_state.best
@@ -486,13 +540,13 @@ class Learner(eqx.Module):
         r0 = fit.pose_error(predicted_now, targets[-1])
         plus = jax.vmap(fit.pose_error, (0, None))(probe_predictions[1 : D + 1], targets[-1])
         minus = jax.vmap(fit.pose_error, (0, None))(probe_predictions[D + 1 :], targets[-1])
-        J = ((plus - minus) / (2.0 * step_size[:, None])).T  # (3, D)
+        J = ((plus - minus) / (2.0 * lin_step[:, None])).T  # (3, D)
         finite = has_transition & jnp.all(jnp.isfinite(r0)) & jnp.all(jnp.isfinite(J))
         J = jnp.where(finite, J, 0.0)
         r0 = jnp.where(finite, r0, 0.0)
         keep = c.evidence_forgetting
         information = keep * state.information + jnp.einsum("cd,ce->cde", J, J)
-        gradient = keep * state.gradient + J * (J @ theta_prev - r0)[:, None]
+        gradient = keep * state.gradient + J * (J @ lin_center - r0)[:, None]
         residual_ss = keep * state.residual_ss + r0**2
         residual_count = keep * state.residual_count + finite.astype(float)
 
@@ -647,6 +701,9 @@ class Learner(eqx.Module):
             switches=state.switches + switched.astype(jnp.int32),
             steps=state.steps + 1,
             acting_gains=acting_gains,
+            probe_center=theta_prev,
+            probe_step=step_size,
+            probe_first_leg=probe_first_leg,
         )
         info = LearnerInfo(
             acted=acted,
