@@ -3,7 +3,7 @@
 Each part runs in its own process: online latency and memory pinned to one core (the
 rover's case), batch throughput and identification on every core this machine allows.
 Writes ``benchmarks/RESULTS.md`` and two plots beside it; prints the report.
-Options: ``--quick`` (smaller grids, for a smoke run), ``--out FILE``.
+Option: ``--out FILE``.
 """
 
 from __future__ import annotations
@@ -70,8 +70,16 @@ def _plots(latency, throughput, out_dir: Path) -> list[str]:
     figure.savefig(out_dir / "latency_vs_population.png", dpi=110, bbox_inches="tight")
     names.append("latency_vs_population.png")
     figure, ax = plt.subplots(figsize=(6, 3.5))
-    batches = [r["batch"] for r in throughput]
-    ax.plot(batches, [r["experiments_per_s"] for r in throughput], "o-")
+    for config in dict.fromkeys(r["config"] for r in throughput):
+        rows = [r for r in throughput if r["config"] == config]
+        ax.plot(
+            [r["batch"] for r in rows],
+            [r["experiments_per_s"] for r in rows],
+            "o-",
+            label=f"learner, {config} configuration",
+        )
+    ax.axhline(20.0, color="k", ls=":", label="target (issue 6)")
+    ax.legend(fontsize=8)
     ax.set(
         xscale="log",
         yscale="log",
@@ -140,23 +148,26 @@ def _report(results, walls, plots, machine) -> list[str]:
         "",
         "## 2. Batch throughput (all cores)",
         "",
-        "`python -m benchmarks.throughput OUT.json`: the learner (default configuration) in the "
-        "compiled closed loop, vmapped over rovers, 50 control periods timed (best of 2) after "
+        "`python -m benchmarks.throughput OUT.json`: the learner in the compiled closed loop, "
+        f"vmapped over rovers, {thr[0]['steps']} control periods timed (best of 2) after "
         "compilation; a 10-lap experiment counted as 2,423 periods.",
         "",
-        "| rovers | compile [s] | wall for 50 periods [s] | rover-periods / s | 10-lap experiments / s |",
-        "|---|---|---|---|---|",
+        "| learner configuration | rovers | compile [s] | wall [s] | rover-periods / s "
+        "| 10-lap experiments / s |",
+        "|---|---|---|---|---|---|",
     ]
     for r in thr:
         lines.append(
-            f"| {r['batch']} | {r['compile_s']:.1f} | {r['wall_s']:.3f} | "
+            f"| {r['config']} | {r['batch']} | {r['compile_s']:.1f} | {r['wall_s']:.3f} | "
             f"{r['rover_steps_per_s']:.0f} | {r['experiments_per_s']:.3f} |"
         )
     best = max(thr, key=lambda r: r["experiments_per_s"])
     lines += [
         "",
-        f"Best: {best['experiments_per_s']:.3f} experiments/s at {best['batch']} rovers (target: 20; "
-        f"{'met' if best['experiments_per_s'] >= 20 else 'not met'}). No GPU on this machine.",
+        f"Best: {best['experiments_per_s']:.3f} experiments/s ({best['config']} configuration, "
+        f"{best['batch']} rovers; target: 20, "
+        f"{'met' if best['experiments_per_s'] >= 20 else 'not met'}). No GPU on this machine. "
+        "What bounds it: `docs/learner.md` section 12.",
         "",
         "## 3. Identification against established libraries",
         "",

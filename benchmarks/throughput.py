@@ -1,7 +1,8 @@
 """Batch throughput (issue 6, item 2): closed-loop learner experiments per wall second.
 
-``B`` rovers (seeds) run the compiled closed loop with the learner (default
-configuration) as one vmapped batch for ``steps`` control periods; compile time apart.
+``B`` rovers (seeds) run the compiled closed loop with the learner (the default
+configuration, and the paper's, Table 2) as one vmapped batch for ``steps`` control
+periods; compile time apart.
 A ten-lap experiment on the paper scenario is ``10 L / (V_d dt)`` = 2,423 control periods
 at the desired speed (the learner's runs take about that long), so
 
@@ -20,7 +21,7 @@ import jax.numpy as jnp
 
 from terralearn import Scenario
 from terralearn.experiment.run import simulate
-from terralearn.learn import Learner
+from terralearn.learn import Learner, LearnerConfig
 
 
 def ten_lap_steps(scenario: Scenario) -> int:
@@ -29,38 +30,49 @@ def ten_lap_steps(scenario: Scenario) -> int:
     )
 
 
-def run(batches=(1, 8, 64, 256), steps=50) -> list[dict]:
+def _batch(scenario, learner, steps):
+    @eqx.filter_jit
+    def go(keys):
+        return jax.vmap(lambda k: simulate(scenario, learner, k, jnp.asarray(100.0), steps))(keys)
+
+    return go
+
+
+CONFIGS = {
+    "default": (LearnerConfig, (1, 8, 64, 256, 1024)),
+    "paper": (LearnerConfig.paper, (1, 64, 1024)),
+}
+
+
+def run(configs=CONFIGS, steps=30) -> list[dict]:
     scenario = Scenario.paper()
-    learner = Learner.for_scenario(scenario)
     per_experiment = ten_lap_steps(scenario)
     rows = []
-    for batch in batches:
-        keys = jax.random.split(jax.random.key(0), batch)
+    for name, (make_config, batches) in configs.items():
+        learner = Learner.for_scenario(scenario, make_config())
+        for batch in batches:
+            keys = jax.random.split(jax.random.key(0), batch)
 
-        @eqx.filter_jit
-        def go(keys):
-            return jax.vmap(lambda k: simulate(scenario, learner, k, jnp.asarray(100.0), steps))(
-                keys
-            )
-
-        start = time.perf_counter()
-        compiled = go.lower(keys).compile()
-        compile_s = time.perf_counter() - start
-        walls = []
-        for _ in range(2):
             start = time.perf_counter()
-            jax.block_until_ready(compiled(keys))
-            walls.append(time.perf_counter() - start)
-        wall = min(walls)
-        rows.append(
-            {
-                "batch": batch,
-                "compile_s": compile_s,
-                "wall_s": wall,
-                "rover_steps_per_s": batch * steps / wall,
-                "experiments_per_s": batch / (wall / steps * per_experiment),
-            }
-        )
+            compiled = _batch(scenario, learner, steps).lower(keys).compile()
+            compile_s = time.perf_counter() - start
+            walls = []
+            for _ in range(2):
+                start = time.perf_counter()
+                jax.block_until_ready(compiled(keys))
+                walls.append(time.perf_counter() - start)
+            wall = min(walls)
+            rows.append(
+                {
+                    "config": name,
+                    "batch": batch,
+                    "steps": steps,
+                    "compile_s": compile_s,
+                    "wall_s": wall,
+                    "rover_steps_per_s": batch * steps / wall,
+                    "experiments_per_s": batch / (wall / steps * per_experiment),
+                }
+            )
     return rows
 
 

@@ -114,9 +114,13 @@ def _segments(track: Track):
 def nearest(track: Track, position: Point) -> TrackPoint:
     """Nearest point of the track to ``position`` [m] (exact over all segments)."""
     start, delta, seg_len = _segments(track)
-    t = jnp.clip(jnp.sum((position - start) * delta, axis=1) / seg_len**2, 0.0, 1.0)
+    # two-component dot products written out: as jnp.sum over the coordinate axis, XLA on
+    # the CPU hands each to a library reduction kernel, several times slower at this size
+    rel = position - start
+    t = jnp.clip((rel[:, 0] * delta[:, 0] + rel[:, 1] * delta[:, 1]) / seg_len**2, 0.0, 1.0)
     proj = start + t[:, None] * delta
-    dist2 = jnp.sum((position - proj) ** 2, axis=1)
+    off = position - proj
+    dist2 = off[:, 0] ** 2 + off[:, 1] ** 2
     i = jnp.argmin(dist2)
     tangent = delta[i] / seg_len[i]
     offset = position - proj[i]

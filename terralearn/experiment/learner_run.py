@@ -6,7 +6,6 @@ from __future__ import annotations
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from ..learn import Learner, LearnerConfig, OnlineLearner
@@ -26,12 +25,14 @@ def online_step_times(controller, scenario: Scenario, key, measurements) -> np.n
     state = online.init(key, measurements[0])
     # compile: the state returned by a step can differ from init's in weak types, so two
     # warm-up calls compile both signatures before anything is timed
-    warm, _, _ = step(state, measurements[0], jnp.asarray(0.0))
-    jax.block_until_ready(step(warm, measurements[0], jnp.asarray(0.2)))
+    # (the time goes in as a NumPy float32, as a rover's clock reading would: cheaper to
+    # pass than a new jax array each period)
+    warm, _, _ = step(state, measurements[0], np.float32(0.0))
+    jax.block_until_ready(step(warm, measurements[0], np.float32(0.2)))
     times, actions = [], []
     for k, z in enumerate(measurements):
         start = time.perf_counter()
-        state, action, _ = step(state, z, jnp.asarray(k * float(scenario.dt)))
+        state, action, _ = step(state, z, np.float32(k * float(scenario.dt)))
         action = jax.block_until_ready(action)
         times.append(time.perf_counter() - start)
         actions.append(np.asarray(action))

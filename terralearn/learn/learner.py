@@ -469,9 +469,14 @@ class Learner(eqx.Module):
                 window_predictions, targets[-W:], transition_valid[-W:], 1.0 / variance
             ) * jnp.maximum(jnp.sum(transition_valid[-W:]), 1)
             delta = members - prior.evidence
-            return window + c.evidence_weight * jnp.einsum(
-                "pd,de,pe->p", delta, information_prior, delta
+            # delta_p^T I delta_p as a sum of D^2 products (a dot here becomes a library
+            # call on the CPU, slower than the fused loop at this size)
+            quadratic = sum(
+                delta[:, i] * information_prior[i, j] * delta[:, j]
+                for i in range(D)
+                for j in range(D)
             )
+            return window + c.evidence_weight * quadratic
 
         def evaluate_members(members):
             if c.fitness == "paper":
