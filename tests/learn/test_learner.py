@@ -166,3 +166,20 @@ def test_acting_gains_follow_the_best_through_a_first_order_filter(smoothing):
     )
     if smoothing:
         assert np.abs(np.diff(acting, axis=0)).max() < np.abs(np.diff(best, axis=0)).max()
+
+
+def test_paper_mode_evidence_identifies_mu_w_through_the_pipelined_probes():
+    # The paper mode ranks members by Eq. 4 and builds the evidence from probes whose two-leg
+    # chain is split across consecutive steps (docs/learner.md section 12). On a slippery
+    # terrain (wheels slip often) that evidence must pin mu_w down, with an honest interval.
+    scenario = Scenario.paper().replace(slope=math.radians(30.0), mu_s=1.0, mu_w=0.3)
+    learner = Learner.for_scenario(scenario, LearnerConfig.paper())
+    result = simulate(scenario, learner, jax.random.key(0), jnp.asarray(100.0), 2 * STEPS)
+    est = result.trace.controller.estimates
+    assert bool(est.identifiable[-1, 1])
+    mu_w, half = float(est.evidence[-1, 1]), 1.96 * float(est.std[-1, 1])
+    assert mu_w == pytest.approx(0.3, rel=0.02)
+    assert abs(mu_w - 0.3) <= max(half, 1e-3)
+    # the carried probes are centred on the GA's best of the previous generation
+    best = np.asarray(result.trace.controller.model_best)
+    np.testing.assert_array_equal(np.asarray(result.controller_state.probe_center), best[-2])
