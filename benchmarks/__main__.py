@@ -149,8 +149,9 @@ def _report(results, walls, plots, machine) -> list[str]:
         "## 2. Batch throughput (all cores)",
         "",
         "`python -m benchmarks.throughput OUT.json`: the learner in the compiled closed loop, "
-        f"vmapped over rovers, {thr[0]['steps']} control periods timed (best of 2) after "
-        "compilation; a 10-lap experiment counted as 2,423 periods.",
+        f"vmapped over rovers, {thr[0]['steps']} control periods timed (best of 2, or one run "
+        "where it takes 5 s or more) after compilation; a 10-lap experiment counted as 2,423 "
+        "periods.",
         "",
         "| learner configuration | rovers | compile [s] | wall [s] | rover-periods / s "
         "| 10-lap experiments / s |",

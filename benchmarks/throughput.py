@@ -39,12 +39,12 @@ def _batch(scenario, learner, steps):
 
 
 CONFIGS = {
-    "default": (LearnerConfig, (1, 8, 64, 256, 1024)),
+    "default": (LearnerConfig, (1, 64, 1024)),
     "paper": (LearnerConfig.paper, (1, 64, 1024)),
 }
 
 
-def run(configs=CONFIGS, steps=30) -> list[dict]:
+def run(configs=CONFIGS, steps=20) -> list[dict]:
     scenario = Scenario.paper()
     per_experiment = ten_lap_steps(scenario)
     rows = []
@@ -57,7 +57,7 @@ def run(configs=CONFIGS, steps=30) -> list[dict]:
             compiled = _batch(scenario, learner, steps).lower(keys).compile()
             compile_s = time.perf_counter() - start
             walls = []
-            for _ in range(2):
+            while len(walls) < 2 and sum(walls) < 5.0:  # best of 2, or one run of >= 5 s
                 start = time.perf_counter()
                 jax.block_until_ready(compiled(keys))
                 walls.append(time.perf_counter() - start)
