@@ -299,8 +299,9 @@ class Learner(eqx.Module):
             switches=jnp.zeros((), jnp.int32),
             steps=jnp.zeros((), jnp.int32),
             acting_gains=jnp.full(self.policy.lower.shape, jnp.nan),
-            probe_center=jnp.zeros((D,)),
-            probe_step=jnp.ones((D,)),
+            # inside the bounds (no transition is scored at the first step anyway)
+            probe_center=0.5 * (self.model.lower + self.model.upper),
+            probe_step=1e-2 * jnp.maximum(0.5 * jnp.abs(self.model.lower + self.model.upper), 0.1),
             probe_first_leg=jnp.zeros((2 * D + 1, 6)),
         )
 
