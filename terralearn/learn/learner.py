@@ -185,6 +185,11 @@ class LearnerInfo(eqx.Module):
     control_fitness: Float[Array, ""]
 
 
+def _probe_step(theta):
+    """Central-difference step of the evidence probes around ``theta``."""
+    return 1e-2 * jnp.maximum(jnp.abs(theta), 0.1)
+
+
 def _shift(buffer, value):
     return jnp.concatenate([buffer[1:], value[None]], axis=0)
 
@@ -278,6 +283,7 @@ class Learner(eqx.Module):
         D = self.model.lower.shape[0]
         features = self.policy.features(observation)
         zero = jnp.zeros((), float)
+        centre = 0.5 * (self.model.lower + self.model.upper)
         return LearnerState(
             key=key,
             dynamics=self.dynamics_population.init(key_d),
@@ -300,8 +306,8 @@ class Learner(eqx.Module):
             steps=jnp.zeros((), jnp.int32),
             acting_gains=jnp.full(self.policy.lower.shape, jnp.nan),
             # inside the bounds (no transition is scored at the first step anyway)
-            probe_center=0.5 * (self.model.lower + self.model.upper),
-            probe_step=1e-2 * jnp.maximum(0.5 * jnp.abs(self.model.lower + self.model.upper), 0.1),
+            probe_center=centre,
+            probe_step=_probe_step(centre),
             probe_first_leg=jnp.zeros((2 * D + 1, 6)),
         )
 
@@ -402,7 +408,7 @@ class Learner(eqx.Module):
         # the evidence prior in the window fitness keeps from drifting where the recent
         # window is silent
         theta_prev = state.dynamics.best
-        step_size = 1e-2 * jnp.maximum(jnp.abs(theta_prev), 0.1)
+        step_size = _probe_step(theta_prev)
 
         def probes_around(center, step):
             return center + jnp.concatenate(
