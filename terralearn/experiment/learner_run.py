@@ -23,8 +23,8 @@ def online_step_times(controller, scenario: Scenario, key, measurements) -> np.n
     online = OnlineLearner(learner=controller, scenario=scenario)
     step = online.compiled_step()  # what a rover calls: the controller compiled as constants
     state = online.init(key, measurements[0])
-    # compile: the state returned by a step can differ from init's in weak types, so two
-    # warm-up calls compile both signatures before anything is timed
+    # compile (init's state has the types a step returns, so one signature; the second
+    # warm-up call checks that nothing is left to compile before anything is timed)
     # (the time goes in as a NumPy float32, as a rover's clock reading would: cheaper to
     # pass than a new jax array each period)
     warm, _, _ = step(state, measurements[0], np.float32(0.0))

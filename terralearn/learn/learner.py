@@ -185,6 +185,10 @@ class LearnerInfo(eqx.Module):
     control_fitness: Float[Array, ""]
 
 
+def _strong(leaf):
+    return jax.lax.convert_element_type(leaf, leaf.dtype) if eqx.is_array(leaf) else leaf
+
+
 def _probe_step(theta):
     """Central-difference step of the evidence probes around ``theta``."""
     return 1e-2 * jnp.maximum(jnp.abs(theta), 0.1)
@@ -778,7 +782,10 @@ class OnlineLearner(eqx.Module):
         key_controller, _ = jax.random.split(key)
         est = sensing.init(self.scenario.estimator, measurement)
         obs = self._observe(est.mean)
-        return (est, self.learner.init(key_controller, obs))
+        # strong types throughout: a step returns strongly typed arrays, so a weakly typed
+        # initial state (from Python scalars such as ``jnp.inf``) would make the second call
+        # compile the whole step a second time
+        return jax.tree.map(_strong, (est, self.learner.init(key_controller, obs)))
 
     def _observe(self, estimate):
         sc = self.scenario

@@ -81,6 +81,21 @@ def test_compiled_step_gives_the_filter_jit_actions(icy_run):
         np.testing.assert_allclose(actions[0], actions[1], atol=1e-4)
 
 
+def test_online_state_keeps_its_types_so_the_step_compiles_once(icy_run):
+    # init's state and the state a step returns have the same dtypes and weak types: a
+    # mismatch would make the rover's second call compile the whole step again (seconds)
+    scenario, learner, result = icy_run
+    online = OnlineLearner(learner=learner, scenario=scenario)
+    z = result.trace.measurement[:2]
+    state = online.init(jax.random.key(7), z[0])
+    after, _, _ = online.compiled_step()(state, z[1], np.float32(0.2))
+
+    def kinds(tree):
+        return [(x.dtype, getattr(x, "weak_type", None), x.shape) for x in jax.tree.leaves(tree)]
+
+    assert kinds(state) == kinds(after)
+
+
 def test_nan_measurement_does_not_corrupt_populations(icy_run):
     scenario, learner, result = icy_run
     online = OnlineLearner(learner=learner, scenario=scenario)
