@@ -22,12 +22,13 @@ information (the bounds ``[0, 20]^2``; ``least_squares`` and CMA start at their 
 Beside them the Cramer-Rao bound of the same data: ``sqrt(diag((J^T Sigma^-1 J)^-1))``
 at the true coefficients, with ``Sigma`` the per-component residual variance at the truth
 (so it includes the estimator's error, which this objective propagates). Reported for 5
-to 120 s of driving and two noise levels; wall times after the objective's compilation
-(each method's own loop compilation included).
+to 120 s of driving and two noise levels; wall times after compilation (the objective and
+each method's loop are compiled once per data length, the drive passed as an argument).
 """
 
 from __future__ import annotations
 
+import functools
 import time
 
 import jax
@@ -66,71 +67,93 @@ def logged_drive(noise_factor: float, seconds: float, seed: int = 0):
     return np.asarray(result.trace.estimate), np.asarray(result.trace.action), scenario
 
 
-def make_objective(scenario, estimates, actions, transitions: int):
-    """Residual vector ``r(theta)`` ``(3 T,)`` and ``Q(theta)``, jitted, vmap-able."""
-    learner = Learner.for_scenario(scenario, LearnerConfig.paper())
-    model, context = learner.model, learner.context
-    starts = jnp.asarray(estimates[1 : transitions + 1])  # skip the estimator's first step
-    targets = jnp.asarray(estimates[2 : transitions + 2])
-    acts = jnp.asarray(actions[1 : transitions + 1])
-    sigma = jnp.array(
-        [float(scenario.noise.position_std)] * 2 + [float(scenario.noise.heading_std)]
-    )
+class Objective:
+    """The prediction-error objective with the drive as an argument: ``residuals(theta,
+    data)`` ``(T, 3)`` (whitened), ``q_batch(thetas, data)`` and ``jacobian(theta, data)``,
+    each compiled once per data length and shared by both noise levels and every method
+    (a cold ``python -m benchmarks`` compiles each shape once, not once per use)."""
 
-    def residuals(theta):
+    def __init__(self, scenario):
+        learner = Learner.for_scenario(scenario, LearnerConfig.paper())
+        self.model, self.context = learner.model, learner.context
+        self.residuals = jax.jit(self._residuals)
+        self.jacobian = jax.jit(jax.jacfwd(self._residuals))
+        self.q_batch = jax.jit(jax.vmap(self._q, in_axes=(0, None)))
+
+    @staticmethod
+    def data(scenario, estimates, actions, transitions: int) -> dict:
+        """The first ``transitions`` of a logged drive (the estimator's first step skipped)."""
+        sigma = [float(scenario.noise.position_std)] * 2 + [float(scenario.noise.heading_std)]
+        return {
+            "starts": jnp.asarray(estimates[1 : transitions + 1]),
+            "targets": jnp.asarray(estimates[2 : transitions + 2]),
+            "actions": jnp.asarray(actions[1 : transitions + 1]),
+            "sigma": jnp.asarray(sigma, jnp.float32),
+        }
+
+    def _residuals(self, theta, data):
+        velocities, pose = jnp.array([2, 3, 5]), jnp.array([0, 1, 4])
+
         def body(velocity, inputs):
             start, action = inputs
-            predicted = model.predict(
-                theta, start.at[jnp.array([2, 3, 5])].set(velocity), action, context
+            predicted = self.model.predict(
+                theta, start.at[velocities].set(velocity), action, self.context
             )
-            return predicted[jnp.array([2, 3, 5])], predicted
+            return predicted[velocities], predicted
 
-        _, predicted = jax.lax.scan(body, starts[0, jnp.array([2, 3, 5])], (starts, acts))
-        error = targets[:, jnp.array([0, 1, 4])] - predicted[:, jnp.array([0, 1, 4])]
+        starts = data["starts"]
+        _, predicted = jax.lax.scan(body, starts[0, velocities], (starts, data["actions"]))
+        error = data["targets"][:, pose] - predicted[:, pose]
         error = error.at[:, 2].set((error[:, 2] + jnp.pi) % (2 * jnp.pi) - jnp.pi)
-        return error / sigma
+        return error / data["sigma"]
 
-    def q(theta):
-        value = jnp.mean(jnp.sum(residuals(theta) ** 2, axis=1))
+    def _q(self, theta, data):
+        value = jnp.mean(jnp.sum(self._residuals(theta, data) ** 2, axis=1))
         return jnp.where(jnp.isfinite(value), value, jnp.inf)
 
-    return jax.jit(residuals), jax.jit(q), jax.jit(jax.vmap(q))
 
-
-def cramer_rao(residuals, truth):
-    r = np.asarray(residuals(jnp.asarray(truth, jnp.float32)))  # (T, 3), whitened
-    J = np.asarray(jax.jacfwd(residuals)(jnp.asarray(truth, jnp.float32)))  # (T, 3, 2)
+def cramer_rao(objective, data, truth):
+    theta = jnp.asarray(truth, jnp.float32)
+    r = np.asarray(objective.residuals(theta, data))  # (T, 3), whitened
+    J = np.asarray(objective.jacobian(theta, data))  # (T, 3, 2)
     variance = np.maximum(r.var(axis=0), 1e-12)  # per component, at the truth
     fisher = np.einsum("tcd,c,tce->de", J, 1.0 / variance, J)
     return np.sqrt(np.diag(np.linalg.inv(fisher)))
 
 
-def _terralearn_ga(q_batch, key):
-    population = Population(lower=jnp.asarray(LOWER), upper=jnp.asarray(UPPER))
-    state = population.init(key)
+_POPULATION = Population(lower=jnp.asarray(LOWER), upper=jnp.asarray(UPPER))
 
+
+@functools.cache
+def _ga_generation(objective):
     @jax.jit
-    def generation(state, key):
+    def generation(state, key, data):
         key_ask, key_new = jax.random.split(key)
-        state = population.tell(state, q_batch(state.members))
+        state = _POPULATION.tell(state, objective.q_batch(state.members, data))
         new = LOWER + (UPPER - LOWER) * jax.random.uniform(key_new, (1, 2))
-        return population.ask(key_ask, state, new), state.best
+        return _POPULATION.ask(key_ask, state, new)
 
-    keys = jax.random.split(key, BUDGET_GENERATIONS)
-    for k in keys:
-        state, best = generation(state, k)
-    return np.asarray(population.tell(state, q_batch(state.members)).best)
+    return generation
 
 
-def _least_squares(residuals):
+def _terralearn_ga(objective, data, key):
+    generation = _ga_generation(objective)
+    state = _POPULATION.init(key)
+    for k in jax.random.split(key, BUDGET_GENERATIONS):
+        state = generation(state, k, data)
+    return np.asarray(_POPULATION.tell(state, objective.q_batch(state.members, data)).best)
+
+
+def _least_squares(objective, data, key):
     from scipy.optimize import least_squares
 
-    flat = jax.jit(lambda t: residuals(t).reshape(-1))
-    jac = jax.jit(jax.jacfwd(lambda t: residuals(t).reshape(-1)))
+    def theta32(t):
+        return jnp.asarray(t, jnp.float32)
+
     fit = least_squares(
-        lambda t: np.asarray(flat(jnp.asarray(t, jnp.float32)), float),
+        lambda t: np.asarray(objective.residuals(theta32(t), data), float).reshape(-1),
         x0=(LOWER + UPPER) / 2,
-        jac=lambda t: np.asarray(jac(jnp.asarray(t, jnp.float32)), float),
+        jac=lambda t: np.asarray(objective.jacobian(theta32(t), data), float).reshape(-1, 2),
         bounds=(LOWER, UPPER),
         method="trf",
         x_scale="jac",
@@ -138,7 +161,7 @@ def _least_squares(residuals):
     return fit.x
 
 
-def _pycma(q_batch, seed):
+def _pycma(objective, data, key):
     import cma
 
     es = cma.CMAEvolutionStrategy(
@@ -148,62 +171,84 @@ def _pycma(q_batch, seed):
             "bounds": [list(LOWER), list(UPPER)],
             "popsize": POPULATION,
             "maxfevals": BUDGET_GENERATIONS * POPULATION,
-            "seed": seed + 1,
+            "seed": int(jax.random.randint(key, (), 1, 2**31 - 1)),
             "verbose": -9,
         },
     )
     while not es.stop():
         candidates = es.ask()
-        values = np.asarray(q_batch(jnp.asarray(np.array(candidates), jnp.float32)), float)
-        es.tell(candidates, list(values))
+        thetas = jnp.asarray(np.array(candidates), jnp.float32)
+        es.tell(candidates, list(np.asarray(objective.q_batch(thetas, data), float)))
     return np.asarray(es.result.xbest)
 
 
-def _evosax(q_batch, key):
+@functools.cache
+def _evosax_generation(objective):
     from evosax.algorithms import CMA_ES
 
     es = CMA_ES(population_size=POPULATION, solution=jnp.zeros(2))
     params = es.default_params.replace(std_init=jnp.asarray(5.0))
-    key, key_init = jax.random.split(key)
-    state = es.init(key_init, jnp.asarray((LOWER + UPPER) / 2, jnp.float32), params)
 
     @jax.jit
-    def generation(state, key):
+    def generation(state, key, data):
         key_ask, key_tell = jax.random.split(key)
         population, state = es.ask(key_ask, state, params)
         population = jnp.clip(population, LOWER, UPPER)
-        state, _ = es.tell(key_tell, population, q_batch(population), state, params)
+        state, _ = es.tell(key_tell, population, objective.q_batch(population, data), state, params)
         return state
 
+    def init(key):
+        return es.init(key, jnp.asarray((LOWER + UPPER) / 2, jnp.float32), params)
+
+    return init, generation
+
+
+def _evosax(objective, data, key):
+    init, generation = _evosax_generation(objective)
+    key, key_init = jax.random.split(key)
+    state = init(key_init)
     for k in jax.random.split(key, BUDGET_GENERATIONS):
-        state = generation(state, k)
+        state = generation(state, k, data)
     return np.asarray(state.best_solution)
+
+
+def _compile(objective, data, key):
+    """Compile everything the methods call for this data length: the objective (its
+    residuals and Jacobian are compiled by the bound), and one generation of each
+    population method's loop."""
+    jax.block_until_ready(objective.q_batch(jnp.ones((POPULATION, 2)), data))
+    jax.block_until_ready(_ga_generation(objective)(_POPULATION.init(key), key, data))
+    init, generation = _evosax_generation(objective)
+    jax.block_until_ready(generation(init(key), key, data))
+
+
+METHODS = (
+    ("terralearn Population (GA)", _terralearn_ga),
+    ("scipy least_squares", _least_squares),
+    ("pycma CMA-ES", _pycma),
+    ("evosax CMA-ES", _evosax),
+)
 
 
 def run(noise_factors=(1.0, 10.0), durations=DURATIONS, seed: int = 0):
     """Rows of ``(noise, seconds, method, mu_s error, mu_w error, wall_s)`` (relative
-    errors); method ``"CRB"`` holds the bound's relative standard deviations."""
+    errors); method ``"CRB"`` holds the bound's relative standard deviations. Wall times
+    are after compilation (``_compile``, once per data length)."""
+    drives = [logged_drive(factor, max(durations), seed) for factor in noise_factors]
+    objective = Objective(drives[0][2])  # the noise level does not enter the model
+    key = jax.random.key(seed)
     rows = []
-    for factor in noise_factors:
-        estimates, actions, scenario = logged_drive(factor, max(durations), seed)
+    for factor, (estimates, actions, scenario) in zip(noise_factors, drives, strict=True):
         for seconds in durations:
             transitions = int(round(seconds / float(scenario.dt)))
-            residuals, q, q_batch = make_objective(scenario, estimates, actions, transitions)
-            crb = cramer_rao(residuals, TRUTH) / TRUTH
+            data = Objective.data(scenario, estimates, actions, transitions)
+            crb = cramer_rao(objective, data, TRUTH) / TRUTH
             rows.append((factor, seconds, "CRB (rel. std)", crb[0], crb[1], float("nan")))
-            key = jax.random.key(seed)
-            # compile the objective first; each method's time then includes only its own
-            # (small) loop compilation, which is part of using it
-            jax.block_until_ready((residuals(jnp.asarray(TRUTH)), q_batch(jnp.ones((8, 2)))))
-            methods = (
-                ("terralearn Population (GA)", _terralearn_ga, (q_batch, key)),
-                ("scipy least_squares", _least_squares, (residuals,)),
-                ("pycma CMA-ES", _pycma, (q_batch, seed)),
-                ("evosax CMA-ES", _evosax, (q_batch, key)),
-            )
-            for name, method, args in methods:
+            if factor == noise_factors[0]:
+                _compile(objective, data, key)  # the same shapes at every noise level
+            for name, method in METHODS:
                 start = time.perf_counter()
-                theta = method(*args)
+                theta = method(objective, data, key)
                 wall = time.perf_counter() - start
                 error = np.abs(np.asarray(theta, float) - TRUTH) / TRUTH
                 rows.append((factor, seconds, name, error[0], error[1], wall))

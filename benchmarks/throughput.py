@@ -44,7 +44,7 @@ CONFIGS = {
 }
 
 
-def run(configs=CONFIGS, steps=20) -> list[dict]:
+def run(configs=CONFIGS, steps=10) -> list[dict]:
     scenario = Scenario.paper()
     per_experiment = ten_lap_steps(scenario)
     rows = []
