@@ -186,6 +186,8 @@ class NumpyLearner:
         self.gradient = np.zeros((3, 2))
         self.residual_ss = np.zeros(3)
         self.residual_count = 0.0
+        self.residual_lag = np.zeros(3)
+        self.residual_prev = np.zeros(3)
         self.prediction_error = np.inf
         self.tracking_error = np.inf
         self.active = False
@@ -305,13 +307,20 @@ class NumpyLearner:
         else:
             finite = True
         keep = c.evidence_forgetting
-        self.information = keep * self.information + np.einsum("cd,ce->cde", J, J)
-        self.gradient = keep * self.gradient + J * (J @ best - r0)[:, None]
+        old_info = np.trace(self.information, axis1=1, axis2=2)
+        excitation = np.clip(np.sum(J * J, axis=1) / np.maximum((1 - keep) * old_info, 1e-30), 0, 1)
+        gate = 1.0 - (1.0 - keep) * excitation
+        self.information = gate[:, None, None] * self.information + np.einsum("cd,ce->cde", J, J)
+        self.gradient = gate[:, None] * self.gradient + J * (J @ best - r0)[:, None]
         self.residual_ss = keep * self.residual_ss + r0**2
         self.residual_count = keep * self.residual_count + float(finite)
+        self.residual_lag = keep * self.residual_lag + r0 * self.residual_prev
+        self.residual_prev = r0
         variance = np.maximum(
             self.residual_ss / max(max(self.residual_count, 1.0) - 2, 1.0), [1e-10, 1e-10, 1e-11]
         )
+        rho = np.clip(self.residual_lag / np.maximum(self.residual_ss, 1e-30), 0.0, 0.95)
+        variance = variance * (1 + rho) / (1 - rho)
         span = self.upper_d - self.lower_d
         A = np.sum(self.information / variance[:, None, None], axis=0) + np.diag(1 / span**2)
         b = (

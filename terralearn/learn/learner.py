@@ -49,7 +49,10 @@ class LearnerConfig(eqx.Module):
 
     Attributes
     ----------
-    dynamics_size, control_size : population sizes (Table 2: 8, 8).
+    dynamics_size, control_size : population sizes (Table 2: 8, 8; the default control
+        population is 32, which keeps the learned policy in control far more reliably at
+        the same rollout cost as 8 candidates from 4 start states, ``docs/learner.md``
+        section 7; :meth:`paper` keeps 8).
     elite : ``C_f`` survivors (Table 2: 3). crossover_rate: ``C_r`` (0.67).
     dynamics_horizon : ``m``, steps propagated for Eq. 4 in the paper mode (1).
     control_horizon : ``n``, steps rolled ahead for Eq. 7 (Table 2: 2; default 5, which
@@ -69,11 +72,13 @@ class LearnerConfig(eqx.Module):
     fallback_prediction_error, fallback_distance : the baseline takes back control when
         the smoothed prediction error or the current estimated distance to the track
         exceed these [m].
-    min_learning_time : no switch before this much driving [s].
+    min_learning_time : no switch before this much driving [s] (60: the baseline's wheel-rate
+        jumps excite the friction that the smoother learned policy no longer does).
     identifiable_rel_width : a coefficient is identifiable when its 95% interval's
         half-width is at most this fraction of its value.
     evidence_forgetting : per-step forgetting factor of the accumulated evidence (0.995:
-        a memory of about 40 s), so that early linearisations far from the truth fade.
+        a memory of about 40 s), so that early linearisations far from the truth fade;
+        gated by excitation (the evidence fades only as fast as new information arrives).
     evidence_weight : weight of the accumulated evidence (its Gauss-Newton quadratic)
         beside the window errors in the window fitness.
     generations_per_step : GA generations per control period (1, the paper's); further
@@ -82,13 +87,13 @@ class LearnerConfig(eqx.Module):
         tracking error over ``n`` periods needs far less resolution than the friction
         identification).
     control_starts : the control fitness averages over this many recent start states
-        (1: the paper's, from the current state only).
+        (1: the paper's and the default, from the current state only).
     gain_smoothing_time : time constant [s] of a first-order filter between the control
         population's best gains and the gains that act (0: the best acts, the paper's).
     """
 
     dynamics_size: int = eqx.field(static=True, default=8)
-    control_size: int = eqx.field(static=True, default=8)
+    control_size: int = eqx.field(static=True, default=32)
     elite: int = eqx.field(static=True, default=3)
     crossover_rate: float = 0.67
     dynamics_horizon: int = eqx.field(static=True, default=1)
@@ -99,7 +104,7 @@ class LearnerConfig(eqx.Module):
     inject_estimate: bool = eqx.field(static=True, default=True)
     generations_per_step: int = eqx.field(static=True, default=1)
     control_substeps: int = eqx.field(static=True, default=20)
-    control_starts: int = eqx.field(static=True, default=4)
+    control_starts: int = eqx.field(static=True, default=1)
     state_weights: Float[Array, "6"] = eqx.field(
         default_factory=lambda: jnp.array([1e3, 1e3, 0.0, 0.0, 180.0 / math.pi, 0.0])
     )
@@ -114,7 +119,7 @@ class LearnerConfig(eqx.Module):
     switch_tracking_error: float = 0.05
     fallback_prediction_error: float = 1e-2
     fallback_distance: float = 0.15
-    min_learning_time: float = 20.0
+    min_learning_time: float = 60.0
     identifiable_rel_width: float = 0.05
     evidence_forgetting: float = 0.995
     evidence_weight: float = 1.0
@@ -125,6 +130,7 @@ class LearnerConfig(eqx.Module):
         """Table 2 as printed, with the paper's fitness (Eq. 4 from the estimate one step
         back, Eq. 7 from the current state only) and a single injected dynamics member."""
         return cls(
+            control_size=8,
             fitness="paper",
             dynamics_horizon=1,
             control_horizon=2,
@@ -158,6 +164,8 @@ class LearnerState(eqx.Module):
     gradient: Float[Array, "C D"]  # per pose component: sum J^T (J theta0 - r0)
     residual_ss: Float[Array, " C"]
     residual_count: Float[Array, ""]
+    residual_lag: Float[Array, " C"]  # sum of r_k r_{k-1} (lag-1 autocovariance)
+    residual_prev: Float[Array, " C"]  # the last transition's residual (0 if none)
     prediction_error: Float[Array, ""]  # smoothed one-step position error [m]
     tracking_error: Float[Array, ""]  # smoothed predicted tracking error [m]
     learned_active: Bool[Array, ""]
@@ -187,6 +195,33 @@ class LearnerInfo(eqx.Module):
 
 def _strong(leaf):
     return jax.lax.convert_element_type(leaf, leaf.dtype) if eqx.is_array(leaf) else leaf
+
+
+def forgetting_gate(information, J, keep):
+    """Per-component forgetting factor of the accumulated evidence, gated by excitation.
+
+    ``information`` ``(C, D, D)`` is the accumulated ``sum J^T J``, ``J`` ``(C, D)`` this
+    step's Jacobian. The old evidence fades only as fast as new information arrives: the
+    factor is ``keep`` once this step's information reaches ``(1 - keep)`` of the
+    accumulated (the steady state under persistent excitation, where plain exponential
+    forgetting would give the same), and 1 when the step carries none (no slip: the data
+    say nothing new about the friction, so what is known is kept)."""
+    D = J.shape[1]
+    # written out over the D coefficients: no library reduction in the hot path
+    new = sum(J[:, d] ** 2 for d in range(D))
+    old = sum(information[:, d, d] for d in range(D))
+    excitation = jnp.clip(new / jnp.maximum((1.0 - keep) * old, 1e-30), 0.0, 1.0)
+    return 1.0 - (1.0 - keep) * excitation
+
+
+def correlation_inflation(lag, sum_of_squares):
+    """Variance inflation ``(1 + rho) / (1 - rho)`` for residuals with lag-1
+    autocorrelation ``rho = lag / sum_of_squares`` (clipped to ``[0, 0.95]``): the
+    effective-sample-size correction of an AR(1) residual sequence. Successive one-step
+    residuals are correlated by model error and the estimator's smoothing; ignoring it
+    makes the intervals too narrow."""
+    rho = jnp.clip(lag / jnp.maximum(sum_of_squares, 1e-30), 0.0, 0.95)
+    return (1.0 + rho) / (1.0 - rho)
 
 
 def _probe_step(theta):
@@ -302,6 +337,8 @@ class Learner(eqx.Module):
             gradient=jnp.zeros((3, D)),
             residual_ss=jnp.zeros((3,)),
             residual_count=zero,
+            residual_lag=jnp.zeros((3,)),
+            residual_prev=jnp.zeros((3,)),
             prediction_error=jnp.asarray(jnp.inf),
             tracking_error=jnp.asarray(jnp.inf),
             learned_active=jnp.zeros((), bool),
@@ -320,7 +357,8 @@ class Learner(eqx.Module):
         D = self.model.lower.shape[0]
         n = jnp.maximum(state.residual_count, 1.0)
         floor = jnp.array([1e-10, 1e-10, 1e-11])  # below any sensor's noise [m^2, m^2, rad^2]
-        return jnp.maximum(state.residual_ss / jnp.maximum(n - D, 1.0), floor)
+        variance = jnp.maximum(state.residual_ss / jnp.maximum(n - D, 1.0), floor)
+        return variance * correlation_inflation(state.residual_lag, state.residual_ss)
 
     def _information(self, state: LearnerState, variance):
         return jnp.sum(state.information / variance[:, None, None], axis=0)
@@ -561,10 +599,12 @@ class Learner(eqx.Module):
         J = jnp.where(finite, J, 0.0)
         r0 = jnp.where(finite, r0, 0.0)
         keep = c.evidence_forgetting
-        information = keep * state.information + jnp.einsum("cd,ce->cde", J, J)
-        gradient = keep * state.gradient + J * (J @ lin_center - r0)[:, None]
+        gate = forgetting_gate(state.information, J, keep)
+        information = gate[:, None, None] * state.information + jnp.einsum("cd,ce->cde", J, J)
+        gradient = gate[:, None] * state.gradient + J * (J @ lin_center - r0)[:, None]
         residual_ss = keep * state.residual_ss + r0**2
         residual_count = keep * state.residual_count + finite.astype(float)
+        residual_lag = keep * state.residual_lag + r0 * state.residual_prev
 
         # model-based velocity at this step (the learned model's one-step prediction)
         model_velocity = jnp.where(
@@ -588,9 +628,16 @@ class Learner(eqx.Module):
         # 3. control population: roll the learned model n steps ahead
         estimates = self.estimates(
             eqx.tree_at(
-                lambda s: (s.information, s.gradient, s.residual_ss, s.residual_count, s.dynamics),
+                lambda s: (
+                    s.information,
+                    s.gradient,
+                    s.residual_ss,
+                    s.residual_count,
+                    s.residual_lag,
+                    s.dynamics,
+                ),
                 state,
-                (information, gradient, residual_ss, residual_count, dyn_state),
+                (information, gradient, residual_ss, residual_count, residual_lag, dyn_state),
             )
         )
         theta_model = estimates.value
@@ -710,6 +757,8 @@ class Learner(eqx.Module):
             gradient=gradient,
             residual_ss=residual_ss,
             residual_count=residual_count,
+            residual_lag=residual_lag,
+            residual_prev=r0,
             prediction_error=prediction_error,
             tracking_error=tracking_error,
             learned_active=active,

@@ -15,7 +15,7 @@ from terralearn.experiment import simulate
 from terralearn.experiment.learner_run import online_step_times
 from terralearn.learn import Learner, LearnerConfig, OnlineLearner
 
-STEPS = 300  # 60 s
+STEPS = 450  # 90 s: the learned policy may act from 60 s on (min_learning_time)
 
 
 @pytest.fixture(scope="module")
@@ -41,11 +41,53 @@ def test_identifies_longitudinal_friction_on_synthetic_drive(icy_run):
 
 
 def test_learner_takes_over_and_records_who_acted(icy_run):
-    _, _, result = icy_run
+    _, learner, result = icy_run
     acted = np.asarray(result.trace.acted)
-    assert acted[0] == 0  # the baseline drives first
-    assert acted[:100].min() == 0
-    assert set(np.unique(acted)) <= {0, 1}
+    time = np.asarray(result.trace.time)
+    assert set(np.unique(acted)) == {0, 1}
+    # the baseline drives until min_learning_time; then the learned policy takes over
+    assert np.all(acted[time < learner.config.min_learning_time] == 0)
+    assert acted[-1] == 1
+
+
+def test_forgetting_is_gated_by_excitation():
+    from terralearn.learn.learner import forgetting_gate
+
+    keep = 0.99
+    information = jnp.stack([jnp.eye(2) * 4.0, jnp.eye(2) * 1.0, jnp.zeros((2, 2))])
+    J = jnp.array([[0.0, 0.0], [0.0, 1.0], [1e-3, 0.0]])
+    gate = np.asarray(forgetting_gate(information, J, keep))
+    assert gate[0] == 1.0  # no new information: nothing is forgotten
+    assert gate[1] == pytest.approx(keep)  # ample new information: plain forgetting
+    assert gate[2] == pytest.approx(keep)  # the first information ever
+    # under persistent excitation the accumulated information reaches the steady state of
+    # plain exponential forgetting, J^T J / (1 - keep)
+    A = jnp.zeros((1, 2, 2))
+    Jp = jnp.array([[0.3, 0.1]])
+    accumulate = jax.jit(
+        lambda A: forgetting_gate(A, Jp, keep)[:, None, None] * A + jnp.einsum("cd,ce->cde", Jp, Jp)
+    )
+    for _ in range(1000):
+        A = accumulate(A)
+    np.testing.assert_allclose(A[0], np.outer(Jp[0], Jp[0]) / (1 - keep), rtol=1e-3)
+
+
+def test_correlated_residuals_inflate_the_variance():
+    from terralearn.learn.learner import correlation_inflation
+
+    rng = np.random.default_rng(0)
+    for rho in (0.0, 0.5, 0.8):
+        # an AR(1) sequence with lag-1 autocorrelation rho
+        e = np.zeros(200_000)
+        w = rng.normal(size=e.size)
+        for k in range(1, e.size):
+            e[k] = rho * e[k - 1] + w[k]
+        lag, ss = float(np.sum(e[1:] * e[:-1])), float(np.sum(e**2))
+        factor = float(correlation_inflation(jnp.asarray(lag), jnp.asarray(ss)))
+        # the variance of a mean of AR(1) samples is (1 + rho) / (1 - rho) times the iid one
+        assert factor == pytest.approx((1 + rho) / (1 - rho), rel=0.05)
+        blocks = e.reshape(-1, 1000).mean(axis=1)
+        assert np.var(blocks) * 1000 / np.var(e) == pytest.approx(factor, rel=0.25)
 
 
 def test_same_seed_same_numbers(icy_run):
@@ -189,7 +231,7 @@ def test_paper_mode_evidence_identifies_mu_w_through_the_pipelined_probes():
     # terrain (wheels slip often) that evidence must pin mu_w down, with an honest interval.
     scenario = Scenario.paper().replace(slope=math.radians(30.0), mu_s=1.0, mu_w=0.3)
     learner = Learner.for_scenario(scenario, LearnerConfig.paper())
-    result = simulate(scenario, learner, jax.random.key(0), jnp.asarray(100.0), 2 * STEPS)
+    result = simulate(scenario, learner, jax.random.key(0), jnp.asarray(100.0), 600)
     est = result.trace.controller.estimates
     assert bool(est.identifiable[-1, 1])
     mu_w, half = float(est.evidence[-1, 1]), 1.96 * float(est.std[-1, 1])
