@@ -57,7 +57,8 @@ def test_forgetting_is_gated_by_excitation():
     information = jnp.stack([jnp.eye(2) * 4.0, jnp.eye(2) * 1.0, jnp.zeros((2, 2))])
     J = jnp.array([[0.0, 0.0], [0.0, 1.0], [1e-3, 0.0]])
     gate = np.asarray(forgetting_gate(information, J, keep))
-    assert gate[0] == 1.0  # no new information: nothing is forgotten
+    # no new information: forgotten ten times more slowly than under excitation
+    assert gate[0] == pytest.approx(1.0 - 0.1 * (1.0 - keep))
     assert gate[1] == pytest.approx(keep)  # ample new information: plain forgetting
     assert gate[2] == pytest.approx(keep)  # the first information ever
     # under persistent excitation the accumulated information reaches the steady state of
