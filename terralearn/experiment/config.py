@@ -92,7 +92,11 @@ _POSITIVE = {
     "learner.evidence_forgetting",
     "learner.smoothing_time",
 }
-_AT_MOST_ONE = {"learner.crossover_rate", "learner.evidence_forgetting"}
+_AT_MOST_ONE = {
+    "learner.crossover_rate",
+    "learner.evidence_forgetting",
+    "learner.evidence_unexcited_rate",
+}
 _CHOICES = {"learner.fitness": ("window", "paper")}
 _SIGNED = {"run.train_seed", "network.burn_in", "network.refine"}
 

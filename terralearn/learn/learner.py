@@ -79,6 +79,9 @@ class LearnerConfig(eqx.Module):
     evidence_forgetting : per-step forgetting factor of the accumulated evidence (0.995:
         a memory of about 40 s), so that early linearisations far from the truth fade;
         gated by excitation (the evidence fades only as fast as new information arrives).
+    evidence_unexcited_rate : the forgetting rate, as a fraction of ``1 - evidence_forgetting``,
+        on a step that carries no information (0.1: a memory of about 400 s; 1: plain
+        exponential forgetting, as before the gate; 0: what is known is kept forever).
     evidence_weight : weight of the accumulated evidence (its Gauss-Newton quadratic)
         beside the window errors in the window fitness.
     generations_per_step : GA generations per control period (1, the paper's); further
@@ -123,6 +126,7 @@ class LearnerConfig(eqx.Module):
     identifiable_rel_width: float = 0.05
     evidence_forgetting: float = 0.995
     evidence_weight: float = 1.0
+    evidence_unexcited_rate: float = 0.1
     gain_smoothing_time: float = 0.0
 
     @classmethod
@@ -601,7 +605,7 @@ class Learner(eqx.Module):
         J = jnp.where(finite, J, 0.0)
         r0 = jnp.where(finite, r0, 0.0)
         keep = c.evidence_forgetting
-        gate = forgetting_gate(state.information, J, keep)
+        gate = forgetting_gate(state.information, J, keep, c.evidence_unexcited_rate)
         information = gate[:, None, None] * state.information + jnp.einsum("cd,ce->cde", J, J)
         gradient = gate[:, None] * state.gradient + J * (J @ lin_center - r0)[:, None]
         residual_ss = keep * state.residual_ss + r0**2
