@@ -135,6 +135,10 @@ class LearnerConfig(eqx.Module):
         back, Eq. 7 from the current state only) and a single injected dynamics member."""
         return cls(
             control_size=8,
+            # the earlier switch and plain forgetting: the gate and the 60 s were measured to
+            # help the window mode with 32 candidates and to hurt this mode (docs/learner.md)
+            min_learning_time=20.0,
+            evidence_unexcited_rate=1.0,
             fitness="paper",
             dynamics_horizon=1,
             control_horizon=2,
