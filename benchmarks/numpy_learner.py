@@ -309,7 +309,7 @@ class NumpyLearner:
         keep = c.evidence_forgetting
         old_info = np.trace(self.information, axis1=1, axis2=2)
         excitation = np.clip(np.sum(J * J, axis=1) / np.maximum((1 - keep) * old_info, 1e-30), 0, 1)
-        gate = 1.0 - (1.0 - keep) * np.maximum(excitation, 0.1)
+        gate = 1.0 - (1.0 - keep) * np.maximum(excitation, c.evidence_unexcited_rate)
         self.information = gate[:, None, None] * self.information + np.einsum("cd,ce->cde", J, J)
         self.gradient = gate[:, None] * self.gradient + J * (J @ best - r0)[:, None]
         self.residual_ss = keep * self.residual_ss + r0**2

@@ -205,23 +205,23 @@ def _strong(leaf):
     return jax.lax.convert_element_type(leaf, leaf.dtype) if eqx.is_array(leaf) else leaf
 
 
-def forgetting_gate(information, J, keep, floor=0.1):
+def forgetting_gate(information, J, keep, unexcited_rate=0.1):
     """Per-component forgetting factor of the accumulated evidence, gated by excitation.
 
     ``information`` ``(C, D, D)`` is the accumulated ``sum J^T J``, ``J`` ``(C, D)`` this
     step's Jacobian. The old evidence fades only as fast as new information arrives: the
     factor is ``keep`` once this step's information reaches ``(1 - keep)`` of the
     accumulated (the steady state under persistent excitation, where plain exponential
-    forgetting would give the same), and ``1 - floor (1 - keep)`` when the step carries
-    none (no slip: the data say nothing new about the friction, so what is known is kept,
-    with a memory ``1 / floor`` times longer, about 400 s by default, so that an estimate
-    the drive no longer checks loosens slowly instead of never)."""
+    forgetting would give the same), and ``1 - unexcited_rate (1 - keep)`` when the step
+    carries none (no slip: the data say nothing new about the friction, so what is known is
+    kept, with a memory ``1 / unexcited_rate`` times longer, about 400 s by default, so that
+    an estimate the drive no longer checks loosens slowly instead of never)."""
     D = J.shape[1]
     # written out over the D coefficients: no library reduction in the hot path
     new = sum(J[:, d] ** 2 for d in range(D))
     old = sum(information[:, d, d] for d in range(D))
     excitation = jnp.clip(new / jnp.maximum((1.0 - keep) * old, 1e-30), 0.0, 1.0)
-    return 1.0 - (1.0 - keep) * jnp.maximum(excitation, floor)
+    return 1.0 - (1.0 - keep) * jnp.maximum(excitation, unexcited_rate)
 
 
 def correlation_inflation(lag, sum_of_squares):
