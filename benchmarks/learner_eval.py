@@ -5,8 +5,10 @@ Run: ``python -m benchmarks.learner_eval [--seeds N] [--laps L] [--terrains pape
 For every terrain, N seeds run as one vmapped batch of closed loops (baseline and
 learner from the same starts and noise draws). Reported per terrain: mu_w within 5% of
 the truth from 60 s on (fraction of seeds), 95% interval coverage of both coefficients
-at 60 s and at the end, identifiability flags, first switch time, and J_tot of the
-learner over the baseline's on the same seeds (both over [0, T_f]).
+at 60 s, at the end and over every step from 60 s on, mu_s within 5% or honestly
+flagged, the evidence resets (prior-data conflicts), identifiability flags, first
+switch time, and J_tot of the learner over the baseline's on the same seeds (both over
+[0, T_f]).
 """
 
 from __future__ import annotations
@@ -55,6 +57,8 @@ def evaluate(name, terrain, seeds, laps, config):
     k60 = int(round(60.0 / float(scenario.dt)))
     rows = {}
     within, cover60, cover_end, id_end, switch, j_tc, t_cs = [], [], [], [], [], [], []
+    cover_time, mu_s_ok = [], []
+    resets = np.asarray(res.trace.controller.evidence_reset).sum(axis=1)
     dt = float(scenario.dt)
     for s in range(seeds):
         n = int(active[s].sum())
@@ -63,6 +67,10 @@ def evaluate(name, terrain, seeds, laps, config):
         cover60.append((low[s, k60] <= truth) & (truth <= high[s, k60]))
         cover_end.append((low[s, n - 1] <= truth) & (truth <= high[s, n - 1]))
         id_end.append(ident[s, n - 1])
+        covered = (low[s, k60:n] <= truth) & (truth <= high[s, k60:n])
+        cover_time.append(covered.mean(axis=0))
+        rel_s = abs(value[s, n - 1, 0] - truth[0]) / truth[0]
+        mu_s_ok.append(bool(rel_s <= 0.05 if ident[s, n - 1, 0] else cover_end[-1][0]))
         acted = np.asarray(res.trace.acted[s, :n])
         times = np.asarray(res.trace.time[s, :n])
         dist = np.asarray(res.trace.distance[s, :n])
@@ -83,6 +91,12 @@ def evaluate(name, terrain, seeds, laps, config):
     rows["95% CI coverage mu_s, mu_w at end"] = (
         f"{cover_end[:, 0].mean():.0%}, {cover_end[:, 1].mean():.0%}"
     )
+    cover_time = np.array(cover_time)
+    rows["95% CI coverage mu_s, mu_w over [60 s, T_f] (share of steps)"] = (
+        f"{cover_time[:, 0].mean():.0%}, {cover_time[:, 1].mean():.0%}"
+    )
+    rows["mu_s within 5%, or not identifiable and covered, at end"] = f"{np.mean(mu_s_ok):.0%}"
+    rows["evidence resets per run, median (max)"] = f"{np.median(resets):.0f} ({resets.max()})"
     rows["identifiable at end mu_s, mu_w"] = f"{id_end[:, 0].mean():.0%}, {id_end[:, 1].mean():.0%}"
     rows["first switch [s] median (max)"] = f"{np.nanmedian(switch):.1f} ({np.nanmax(switch):.1f})"
     rows["laps completed (min)"] = f"{int(np.min(np.asarray(res.metrics.laps)))}"

@@ -188,6 +188,8 @@ class NumpyLearner:
         self.residual_count = 0.0
         self.residual_lag = np.zeros(3)
         self.residual_prev = np.zeros(3)
+        self.score_products = np.zeros((3, 2, 3, 2))
+        self.score_trail = np.zeros((3, 2))
         self.prediction_error = np.inf
         self.tracking_error = np.inf
         self.active = False
@@ -329,8 +331,21 @@ class NumpyLearner:
         )
         cov = np.linalg.inv(A)
         theta = cov @ b
-        half = 1.96 * np.sqrt(np.maximum(np.diag(cov), 0))
-        identifiable = half <= c.identifiable_rel_width * np.maximum(np.abs(theta), 1e-3)
+        # robust (sandwich) covariance: scores at the updated estimate, exponential kernel
+        score = J * (r0 + J @ (theta - best))[:, None]
+        past = c.score_correlation * gate[:, None] * self.score_trail
+        self.score_products = (
+            np.einsum("c,e->ce", gate, gate)[:, None, :, None] * self.score_products
+            + np.einsum("cd,ef->cdef", score, score)
+            + np.einsum("cd,ef->cdef", score, past)
+            + np.einsum("cd,ef->cdef", past, score)
+        )
+        self.score_trail = score + past
+        meat = np.einsum("cdef,c,e->df", self.score_products, 1 / variance, 1 / variance)
+        robust = np.diag(cov @ meat @ cov)
+        half = 1.96 * np.sqrt(np.maximum(np.maximum(np.diag(cov), robust), 0))
+        inside = (theta >= self.lower_d) & (theta <= self.upper_d)
+        identifiable = inside & (half <= c.identifiable_rel_width * np.maximum(np.abs(theta), 1e-3))
         theta_model = np.where(identifiable, theta, theta_best)
         model_velocity = probe[0, [2, 3, 5]] if finite else est[[2, 3, 5]]
         self.velocities[-1] = model_velocity

@@ -82,6 +82,14 @@ class LearnerConfig(eqx.Module):
     evidence_unexcited_rate : the forgetting rate, as a fraction of ``1 - evidence_forgetting``,
         on a step that carries no information (0.1: a memory of about 400 s; 1: plain
         exponential forgetting, as before the gate; 0: what is known is kept forever).
+    score_correlation : correlation per step of the exponential kernel in the robust
+        (sandwich) covariance of the evidence estimate (0.7); the reported standard error is
+        the larger of the model-based and the robust one (docs/learner.md section 4).
+    conflict_ratio : the accumulated evidence is discarded when the recent window alone
+        prefers another member by far: its whitened window error below this fraction of the
+        fittest member's (0.25; 0 disables; window fitness only). A Gauss-Newton quadratic
+        made from linearisations far from the truth can pin the population to a wrong
+        coefficient with a narrow interval (docs/learner.md section 4).
     evidence_weight : weight of the accumulated evidence (its Gauss-Newton quadratic)
         beside the window errors in the window fitness.
     generations_per_step : GA generations per control period (1, the paper's); further
@@ -127,6 +135,8 @@ class LearnerConfig(eqx.Module):
     evidence_forgetting: float = 0.995
     evidence_weight: float = 1.0
     evidence_unexcited_rate: float = 0.1
+    score_correlation: float = 0.7
+    conflict_ratio: float = 0.25
     gain_smoothing_time: float = 0.0
 
     @classmethod
@@ -174,12 +184,15 @@ class LearnerState(eqx.Module):
     residual_count: Float[Array, ""]
     residual_lag: Float[Array, " C"]  # sum of r_k r_{k-1} (lag-1 autocovariance)
     residual_prev: Float[Array, " C"]  # the last transition's residual (0 if none)
+    score_products: Float[Array, "C D C D"]  # robust covariance's meat: sum of score products
+    score_trail: Float[Array, "C D"]  # kernel-weighted sum of the past scores
     prediction_error: Float[Array, ""]  # smoothed one-step position error [m]
     tracking_error: Float[Array, ""]  # smoothed predicted tracking error [m]
     learned_active: Bool[Array, ""]
     first_switch_time: Float[Array, ""]
     switches: Int[Array, ""]
     steps: Int[Array, ""]
+    evidence_resets: Int[Array, ""]  # prior-data conflicts so far (evidence discarded)
     acting_gains: Float[Array, " G"]  # the gains that act (smoothed GA best; NaN at start)
     # paper mode's pipelined probes: centre, step and first-leg predictions for the next step
     probe_center: Float[Array, " D"]
@@ -199,6 +212,7 @@ class LearnerInfo(eqx.Module):
     tracking_error: Float[Array, ""]
     dynamics_fitness: Float[Array, ""]
     control_fitness: Float[Array, ""]
+    evidence_reset: Bool[Array, ""]  # this step's window contradicted the evidence
 
 
 def _strong(leaf):
@@ -232,6 +246,44 @@ def correlation_inflation(lag, sum_of_squares):
     makes the intervals too narrow."""
     rho = jnp.clip(lag / jnp.maximum(sum_of_squares, 1e-30), 0.0, 0.95)
     return (1.0 + rho) / (1.0 - rho)
+
+
+def accumulate_scores(products, trail, score, gate, correlation):
+    """One step of the robust covariance's meat with forgetting and an exponential kernel.
+
+    ``score`` ``(C, D)`` is this step's per-component score ``J_c e_c``; ``gate`` ``(C,)``
+    the forgetting factors of the information. With the weight ``w_j`` that the forgetting
+    leaves on step ``j``, the meat is ``sum_{j, l} phi^|j - l| w_j w_l s_j s_l^T`` (``phi`` =
+    ``correlation``), kept as ``products`` ``(C, D, C, D)`` and ``trail`` ``(C, D)`` =
+    ``sum_j phi^(k - j) w_j s_j``. The kernel ``phi^|h|`` is a valid autocorrelation, so the
+    meat stays positive semi-definite; like Bartlett's kernel it down-weights the longer
+    lags. Returns ``(products, trail)``."""
+    past = correlation * gate[:, None] * trail
+    gate2 = gate[:, None, None, None] * gate[None, None, :, None]
+    products = (
+        gate2 * products
+        + score[:, :, None, None] * score[None, None, :, :]
+        + score[:, :, None, None] * past[None, None, :, :]
+        + past[:, :, None, None] * score[None, None, :, :]
+    )
+    return products, score + past
+
+
+def robust_variance(cov, products, variance):
+    """Diagonal of the sandwich ``A^-1 M A^-1``: ``cov`` = ``A^-1`` ``(D, D)``, ``M`` =
+    ``sum_{c, c'} products_{c c'} / (v_c v_c')`` with the per-component residual variances
+    ``v`` that whiten the information (written out over the few components: no library
+    reductions in the hot path)."""
+    C, D = products.shape[0], products.shape[1]
+    meat = sum(
+        products[i, :, j, :] / (variance[i] * variance[j]) for i in range(C) for j in range(C)
+    )
+    return jnp.stack(
+        [
+            sum(cov[d, i] * meat[i, j] * cov[j, d] for i in range(D) for j in range(D))
+            for d in range(D)
+        ]
+    )
 
 
 def _probe_step(theta):
@@ -349,12 +401,15 @@ class Learner(eqx.Module):
             residual_count=zero,
             residual_lag=jnp.zeros((3,)),
             residual_prev=jnp.zeros((3,)),
+            score_products=jnp.zeros((3, D, 3, D)),
+            score_trail=jnp.zeros((3, D)),
             prediction_error=jnp.asarray(jnp.inf),
             tracking_error=jnp.asarray(jnp.inf),
             learned_active=jnp.zeros((), bool),
             first_switch_time=jnp.asarray(jnp.nan),
             switches=jnp.zeros((), jnp.int32),
             steps=jnp.zeros((), jnp.int32),
+            evidence_resets=jnp.zeros((), jnp.int32),
             acting_gains=jnp.full(self.policy.lower.shape, jnp.nan),
             # inside the bounds (no transition is scored at the first step anyway)
             probe_center=centre,
@@ -373,37 +428,49 @@ class Learner(eqx.Module):
     def _information(self, state: LearnerState, variance):
         return jnp.sum(state.information / variance[:, None, None], axis=0)
 
-    def estimates(self, state: LearnerState) -> Estimates:
-        """Coefficient estimates from the accumulated one-step prediction errors
-        (Gauss-Newton information with per-component residual variances, a weak prior of
-        one bound range) and the GA's best member where the data do not identify them."""
-        D = self.model.lower.shape[0]
-        variance = self._residual_variance(state)
+    def _evidence_system(self, state: LearnerState, variance):
+        """The accumulated evidence's normal equations with the weak prior: ``(A, b)``."""
         span = self.model.upper - self.model.lower
         prior_precision = 1.0 / span**2
         prior_mean = 0.5 * (self.model.upper + self.model.lower)
         A = self._information(state, variance) + jnp.diag(prior_precision)
         b = jnp.sum(state.gradient / variance[:, None], axis=0) + prior_precision * prior_mean
+        return A, b
+
+    def estimates(self, state: LearnerState) -> Estimates:
+        """Coefficient estimates from the accumulated one-step prediction errors
+        (Gauss-Newton information with per-component residual variances, a weak prior of
+        one bound range) and the GA's best member where the data do not identify them.
+
+        The standard error is the larger of the model-based one and the robust (sandwich)
+        one, ``A^-1 M A^-1`` with ``M`` the kernel-weighted products of the per-step scores:
+        the robust one holds when the residuals are larger on the steps that carry the
+        information (slip) or correlated in time (``docs/learner.md`` section 4). Where the
+        Gauss-Newton solution lies outside the bounds its curvature means nothing, and the
+        interval is the whole bound range."""
+        D = self.model.lower.shape[0]
+        variance = self._residual_variance(state)
+        A, b = self._evidence_system(state, variance)
         cov = fit.spd_inverse(A)
         theta = cov @ b
-        std = jnp.sqrt(jnp.maximum(jnp.diagonal(cov), 0.0))
+        robust_var = robust_variance(cov, state.score_products, variance)
+        std = jnp.sqrt(jnp.maximum(jnp.maximum(jnp.diagonal(cov), robust_var), 0.0))
         half = 1.96 * std
         scale = jnp.maximum(jnp.abs(theta), 1e-3)
+        inside = (theta >= self.model.lower) & (theta <= self.model.upper)
         identifiable = (half <= self.config.identifiable_rel_width * scale) & (
             state.residual_count > D
         )
-        identifiable &= (theta >= self.model.lower) & (theta <= self.model.upper)
+        identifiable &= inside
         ga = state.dynamics.best
         value = jnp.where(identifiable, theta, ga)
-        low = jnp.clip(
-            jnp.where(identifiable, theta - half, jnp.minimum(theta - half, ga)),
-            self.model.lower,
-            self.model.upper,
-        )
+        # not identifiable: the curvature interval widened to hold the GA's best; the whole
+        # range where the solution left the bounds
+        low = jnp.where(identifiable, theta - half, jnp.minimum(theta - half, ga))
+        high = jnp.where(identifiable, theta + half, jnp.maximum(theta + half, ga))
+        low = jnp.clip(jnp.where(inside, low, self.model.lower), self.model.lower, self.model.upper)
         high = jnp.clip(
-            jnp.where(identifiable, theta + half, jnp.maximum(theta + half, ga)),
-            self.model.lower,
-            self.model.upper,
+            jnp.where(inside, high, self.model.upper), self.model.lower, self.model.upper
         )
         evidence = jnp.clip(theta, self.model.lower, self.model.upper)
         return Estimates(
@@ -521,7 +588,8 @@ class Learner(eqx.Module):
                     )
                     return jnp.where(jnp.all(valid[-1 - m :]), q, 0.0)
 
-                return jax.vmap(paper_fitness)(members)
+                q = jax.vmap(paper_fitness)(members)
+                return q, q
             # whitened window errors plus the older evidence as a Gauss-Newton quadratic
             # (the marginalisation of a sliding-window estimator; docs/learner.md)
             window = jax.vmap(fit.window_dynamics_fitness, (0, None, None, None))(
@@ -535,13 +603,13 @@ class Learner(eqx.Module):
                 for i in range(D)
                 for j in range(D)
             )
-            return window + c.evidence_weight * quadratic
+            return window + c.evidence_weight * quadratic, window
 
         def evaluate_members(members):
             if c.fitness == "paper":
-                return dynamics_fitness(members, None)
+                return dynamics_fitness(members, None)[0]
             preds = two_leg(jnp.repeat(members, W, axis=0), members.shape[0], 0)
-            return dynamics_fitness(members, preds.reshape(members.shape[0], W, -1))
+            return dynamics_fitness(members, preds.reshape(members.shape[0], W, -1))[0]
 
         def paper_and_probes():
             """Eq. 4 for every member (``m`` steps from the estimate ``m`` steps back) and
@@ -594,7 +662,18 @@ class Learner(eqx.Module):
             probe_predictions = predictions[P * W :]
             probe_first_leg = state.probe_first_leg  # unused: the chain runs within the step
             lin_center, lin_step = theta_prev, step_size
-            q = dynamics_fitness(members, predictions[: P * W].reshape(P, W, -1))
+            q, window_error = dynamics_fitness(members, predictions[: P * W].reshape(P, W, -1))
+        # prior-data conflict: the recent window alone prefers another member by far (its
+        # whitened error under conflict_ratio times the fittest member's), so the accumulated
+        # evidence, a quadratic from linearisations that may have been made far from the
+        # truth, contradicts the data and pins the population: discard it and rebuild
+        if c.fitness == "paper":
+            conflict = jnp.zeros((), bool)
+        else:
+            fittest_window = window_error[jnp.argmin(q)]
+            conflict = jnp.isfinite(fittest_window) & (
+                jnp.min(window_error) < c.conflict_ratio * fittest_window
+            )
         dyn_state = self.dynamics_population.tell(dyn_state, q)
         theta_best = dyn_state.best
 
@@ -608,13 +687,32 @@ class Learner(eqx.Module):
         finite = has_transition & jnp.all(jnp.isfinite(r0)) & jnp.all(jnp.isfinite(J))
         J = jnp.where(finite, J, 0.0)
         r0 = jnp.where(finite, r0, 0.0)
-        keep = c.evidence_forgetting
-        gate = forgetting_gate(state.information, J, keep, c.evidence_unexcited_rate)
+        keep = jnp.where(conflict, 0.0, c.evidence_forgetting)
+        gate = jnp.where(
+            conflict,
+            0.0,
+            forgetting_gate(state.information, J, c.evidence_forgetting, c.evidence_unexcited_rate),
+        )
         information = gate[:, None, None] * state.information + jnp.einsum("cd,ce->cde", J, J)
         gradient = gate[:, None] * state.gradient + J * (J @ lin_center - r0)[:, None]
         residual_ss = keep * state.residual_ss + r0**2
         residual_count = keep * state.residual_count + finite.astype(float)
         residual_lag = keep * state.residual_lag + r0 * state.residual_prev
+        # robust covariance: this step's score J_c e_c (C, D) with the residual e at the
+        # updated evidence estimate, its product with itself and with the kernel-weighted
+        # past scores; forgotten as the information is (squared: a weight w on a squared
+        # residual weighs its score product by w^2)
+        updated = eqx.tree_at(
+            lambda s: (s.information, s.gradient, s.residual_ss, s.residual_count, s.residual_lag),
+            state,
+            (information, gradient, residual_ss, residual_count, residual_lag),
+        )
+        A_now, b_now = self._evidence_system(updated, self._residual_variance(updated))
+        theta_now = fit.spd_inverse(A_now) @ b_now
+        e = r0 + sum(J[:, d] * (theta_now[d] - lin_center[d]) for d in range(D))
+        score_products, score_trail = accumulate_scores(
+            state.score_products, state.score_trail, J * e[:, None], gate, c.score_correlation
+        )
 
         # model-based velocity at this step (the learned model's one-step prediction)
         model_velocity = jnp.where(
@@ -638,16 +736,9 @@ class Learner(eqx.Module):
         # 3. control population: roll the learned model n steps ahead
         estimates = self.estimates(
             eqx.tree_at(
-                lambda s: (
-                    s.information,
-                    s.gradient,
-                    s.residual_ss,
-                    s.residual_count,
-                    s.residual_lag,
-                    s.dynamics,
-                ),
-                state,
-                (information, gradient, residual_ss, residual_count, residual_lag, dyn_state),
+                lambda s: (s.score_products, s.dynamics),
+                updated,
+                (score_products, dyn_state),
             )
         )
         theta_model = estimates.value
@@ -769,12 +860,15 @@ class Learner(eqx.Module):
             residual_count=residual_count,
             residual_lag=residual_lag,
             residual_prev=r0,
+            score_products=score_products,
+            score_trail=score_trail,
             prediction_error=prediction_error,
             tracking_error=tracking_error,
             learned_active=active,
             first_switch_time=first_switch,
             switches=state.switches + switched.astype(jnp.int32),
             steps=state.steps + 1,
+            evidence_resets=state.evidence_resets + conflict.astype(jnp.int32),
             acting_gains=acting_gains,
             probe_center=theta_prev,
             probe_step=step_size,
@@ -790,6 +884,7 @@ class Learner(eqx.Module):
             tracking_error=tracking_error,
             dynamics_fitness=dyn_state.best_fitness,
             control_fitness=ctrl_state.best_fitness,
+            evidence_reset=conflict,
         )
         return new_state, action, info
 

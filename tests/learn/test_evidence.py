@@ -1,0 +1,123 @@
+"""What the accumulated evidence may claim (issue 3, Identifiability and Calibration): the
+robust covariance against a Monte Carlo reference, and evidence that the data contradict."""
+
+import dataclasses
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from terralearn import Scenario
+from terralearn.experiment import simulate
+from terralearn.learn import Learner, LearnerConfig
+from terralearn.learn.fitness import spd_inverse
+from terralearn.learn.learner import accumulate_scores, robust_variance
+
+
+def test_accumulated_scores_are_the_explicit_kernel_sum():
+    rng = np.random.default_rng(0)
+    K, C, D, phi = 30, 2, 2, 0.7
+    scores = rng.normal(size=(K, C, D))
+    gates = rng.uniform(0.9, 1.0, size=(K, C))
+    products, trail = jnp.zeros((C, D, C, D)), jnp.zeros((C, D))
+    for k in range(K):
+        products, trail = accumulate_scores(
+            products, trail, jnp.asarray(scores[k]), jnp.asarray(gates[k]), phi
+        )
+    # weight left on step j for component c: the product of the later steps' gates
+    w = np.array([[np.prod(gates[j + 1 :, c]) for c in range(C)] for j in range(K)])
+    lags = np.abs(np.arange(K)[:, None] - np.arange(K)[None, :])
+    a = w[:, :, None] * scores  # (K, C, D)
+    expected = np.einsum("jl,jcd,lfe->cdfe", phi**lags, a, a)
+    np.testing.assert_allclose(np.asarray(products), expected, rtol=1e-4, atol=1e-6)
+
+
+def test_robust_variance_matches_monte_carlo_under_heteroskedastic_noise():
+    # A straight line fitted by least squares, with noise that grows with the regressor (as
+    # the residuals grow on the slipping steps that carry the friction information): the
+    # model-based variance is too small, the sandwich agrees with the spread of the
+    # estimates over many repetitions.
+    rng = np.random.default_rng(1)
+    n, reps = 300, 2000
+    u = rng.normal(size=n)
+    X = np.stack([np.ones(n), u], axis=1)  # (n, 2)
+    noise_std = 0.1 + u**2
+    Y = X @ np.array([1.0, 2.0]) + noise_std * rng.normal(size=(reps, n))
+    XtX = X.T @ X
+    theta_hat = np.linalg.solve(XtX, X.T @ Y.T).T  # (reps, 2)
+    residual = Y - theta_hat @ X.T
+    v = np.sum(residual**2, axis=1) / (n - 2)
+
+    # the learner's conventions: r(theta) = y - x theta, J = -x, one pose component
+    J = jnp.asarray(-X)[:, None, :]  # (n, C=1, D)
+
+    def robust(residual_k, variance):
+        scores = J * jnp.asarray(residual_k)[:, None, None]
+
+        def body(carry, score):
+            return accumulate_scores(*carry, score, jnp.ones(1), 0.0), None
+
+        (products, _), _ = jax.lax.scan(
+            body, (jnp.zeros((1, 2, 1, 2)), jnp.zeros((1, 2))), scores
+        )
+        cov = spd_inverse(jnp.asarray(XtX) / variance)
+        return robust_variance(cov, products, variance[None]), jnp.diagonal(cov)
+
+    robust_var, model_var = jax.vmap(robust)(
+        jnp.asarray(residual, jnp.float32), jnp.asarray(v, jnp.float32)
+    )
+    reference = theta_hat.var(axis=0)
+    np.testing.assert_allclose(np.asarray(robust_var).mean(axis=0), reference, rtol=0.15)
+    # the model-based variance of the slope misses the heteroskedasticity by far
+    assert float(np.asarray(model_var).mean(axis=0)[1]) < 0.5 * reference[1]
+
+
+class _Planted(Learner):
+    """A learner whose accumulated evidence starts confidently wrong: ``mu_w = 6 +- 0.05``
+    (what linearisations far from the truth made on a drive of ``benchmarks.learner_eval``
+    before the conflict test), with the whole dynamics population there."""
+
+    def init(self, key, observation):
+        state = super().init(key, observation)
+        theta = jnp.array([5.0, 6.0])
+        variance = 1e-6  # ~1 mm residuals in x
+        precision = jnp.diag(jnp.array([1.0, 1.0 / 0.05**2]))
+        information = jnp.zeros((3, 2, 2)).at[0].set(precision * variance)
+        members = jnp.broadcast_to(theta, state.dynamics.members.shape)
+        return eqx.tree_at(
+            lambda s: (
+                s.information,
+                s.gradient,
+                s.residual_ss,
+                s.residual_count,
+                s.dynamics.members,
+            ),
+            state,
+            (
+                information,
+                jnp.einsum("cde,e->cd", information, theta),
+                jnp.array([8e-6, 8e-6, 8e-7]),
+                jnp.asarray(10.0),
+                members,
+            ),
+        )
+
+
+@pytest.mark.parametrize("conflict_ratio", [0.25, 0.0])
+def test_evidence_the_data_contradict_is_discarded(conflict_ratio):
+    scenario = Scenario.paper().replace(slope=math.radians(20.0), mu_s=3.0, mu_w=0.6)
+    config = dataclasses.replace(LearnerConfig(), conflict_ratio=conflict_ratio)
+    base = Learner.for_scenario(scenario, config)
+    learner = _Planted(**{f.name: getattr(base, f.name) for f in dataclasses.fields(base)})
+    result = simulate(scenario, learner, jax.random.key(5), jnp.asarray(100.0), 150)
+    mu_w = float(result.trace.controller.estimates.value[-1, 1])
+    resets = int(np.asarray(result.trace.controller.evidence_reset).sum())
+    if conflict_ratio:
+        assert resets >= 1
+        assert mu_w == pytest.approx(0.6, rel=0.05)
+    else:  # without the test the planted evidence pins the population far from the truth
+        assert resets == 0
+        assert abs(mu_w - 0.6) > 1.0
