@@ -59,6 +59,7 @@ def evaluate(name, terrain, seeds, laps, config):
     within, cover60, cover_end, id_end, switch, j_tc, t_cs = [], [], [], [], [], [], []
     cover_time, mu_s_ok = [], []
     resets = np.asarray(res.trace.controller.evidence_reset).sum(axis=1)
+    escapes = np.asarray(res.trace.controller.velocity_reset).sum(axis=1)
     dt = float(scenario.dt)
     for s in range(seeds):
         n = int(active[s].sum())
@@ -97,6 +98,9 @@ def evaluate(name, terrain, seeds, laps, config):
     )
     rows["mu_s within 5%, or not identifiable and covered, at end"] = f"{np.mean(mu_s_ok):.0%}"
     rows["evidence resets per run, median (max)"] = f"{np.median(resets):.0f} ({resets.max()})"
+    rows["of which velocity-trap escapes, median (max)"] = (
+        f"{np.median(escapes):.0f} ({escapes.max()})"
+    )
     rows["identifiable at end mu_s, mu_w"] = f"{id_end[:, 0].mean():.0%}, {id_end[:, 1].mean():.0%}"
     rows["first switch [s] median (max)"] = f"{np.nanmedian(switch):.1f} ({np.nanmax(switch):.1f})"
     rows["laps completed (min)"] = f"{int(np.min(np.asarray(res.metrics.laps)))}"

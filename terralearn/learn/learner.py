@@ -27,6 +27,7 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from .. import sensing
@@ -90,6 +91,14 @@ class LearnerConfig(eqx.Module):
         fittest member's (0.25; 0 disables; window fitness only). A Gauss-Newton quadratic
         made from linearisations far from the truth can pin the population to a wrong
         coefficient with a narrow interval (docs/learner.md section 4).
+    challengers : window fitness only: this many fixed coefficient vectors spread over the
+        bounds (a Halton set, denser near the lower bounds) whose predictions carry their own
+        velocities from step to step, beside the GA's best doing the same; when one of them
+        predicts the poses far better (smoothed whitened error under ``conflict_ratio`` times
+        the best's), the stored model-based velocities and the GA's best are caught in each
+        other's error (docs/learner.md section 4): the velocities are replaced by that
+        challenger's, it is injected into the population and the evidence is discarded.
+        0 disables.
     evidence_weight : weight of the accumulated evidence (its Gauss-Newton quadratic)
         beside the window errors in the window fitness.
     generations_per_step : GA generations per control period (1, the paper's); further
@@ -137,6 +146,7 @@ class LearnerConfig(eqx.Module):
     evidence_unexcited_rate: float = 0.1
     score_correlation: float = 0.7
     conflict_ratio: float = 0.25
+    challengers: int = eqx.field(static=True, default=16)
     gain_smoothing_time: float = 0.0
 
     @classmethod
@@ -193,6 +203,9 @@ class LearnerState(eqx.Module):
     switches: Int[Array, ""]
     steps: Int[Array, ""]
     evidence_resets: Int[Array, ""]  # prior-data conflicts so far (evidence discarded)
+    chain_velocities: Float[Array, "K1 3"]  # self-carried velocities: challengers, GA best
+    chain_error: Float[Array, " K1"]  # their smoothed whitened one-step pose errors
+    chain_history: Float[Array, "K H 3"]  # the challengers' velocities at the last H steps
     acting_gains: Float[Array, " G"]  # the gains that act (smoothed GA best; NaN at start)
     # paper mode's pipelined probes: centre, step and first-leg predictions for the next step
     probe_center: Float[Array, " D"]
@@ -213,6 +226,7 @@ class LearnerInfo(eqx.Module):
     dynamics_fitness: Float[Array, ""]
     control_fitness: Float[Array, ""]
     evidence_reset: Bool[Array, ""]  # this step's window contradicted the evidence
+    velocity_reset: Bool[Array, ""]  # a challenger's own velocities replaced the stored ones
 
 
 def _strong(leaf):
@@ -373,6 +387,25 @@ class Learner(eqx.Module):
         )
 
     @property
+    def challenger_set(self):
+        """``(K, D)`` fixed challengers: a Halton set ``u`` in ``[0, 1]^D`` mapped to
+        ``lower + (upper - lower) u^2`` (denser near the lower bounds, where friction
+        coefficients usually lie)."""
+        K, D = self.config.challengers, self.model.lower.shape[0]
+        primes = [2, 3, 5, 7, 11, 13, 17, 19, 23, 29][:D]
+
+        def radical_inverse(i, b):
+            f, r = 1.0, 0.0
+            while i > 0:
+                f /= b
+                r += f * (i % b)
+                i //= b
+            return r
+
+        u = np.array([[radical_inverse(i + 1, b) for b in primes] for i in range(K)])
+        return self.model.lower + (self.model.upper - self.model.lower) * jnp.asarray(u**2)
+
+    @property
     def history(self) -> int:
         c = self.config
         return max(c.window, c.inverse_window, c.dynamics_horizon) + 1
@@ -410,6 +443,9 @@ class Learner(eqx.Module):
             switches=jnp.zeros((), jnp.int32),
             steps=jnp.zeros((), jnp.int32),
             evidence_resets=jnp.zeros((), jnp.int32),
+            chain_velocities=jnp.zeros((self.config.challengers + 1, 3)),
+            chain_error=jnp.full((self.config.challengers + 1,), jnp.inf),
+            chain_history=jnp.zeros((self.config.challengers, H, 3)),
             acting_gains=jnp.full(self.policy.lower.shape, jnp.nan),
             # inside the bounds (no transition is scored at the first step anyway)
             probe_center=centre,
@@ -536,6 +572,8 @@ class Learner(eqx.Module):
 
         probes = probes_around(theta_prev, step_size)
         n_probe = 2 * D + 1
+        use_chains = c.fitness != "paper" and c.challengers > 0
+        K1 = c.challengers + 1
         predict = jax.vmap(self.model.predict, (0, 0, 0, None))
         chain_valid = valid[-W - 2 : -2]
         # the chain starts from the estimated poses with the learner's model-based
@@ -545,9 +583,11 @@ class Learner(eqx.Module):
         prior = self.estimates(state)
         information_prior = self._information(state, variance)
 
-        def two_leg(thetas, n_members, extra):
+        def two_leg(thetas, n_members, extra, single=None):
             """Chained predictions for ``n_members`` members on the window and ``extra``
-            rows on the newest transition (``thetas`` holds both, members first)."""
+            rows on the newest transition (``thetas`` holds both, members first); the
+            ``single`` ``(thetas, starts)`` rows join the second leg's call only (one step
+            on the newest transition from their own starts)."""
 
             def tile(window, last):
                 return jnp.concatenate(
@@ -570,7 +610,19 @@ class Learner(eqx.Module):
                 second_start.at[:, jnp.array([2, 3, 5])].set(first_leg[:, jnp.array([2, 3, 5])]),
                 second_start,
             )
-            return predict(thetas, second_start, tile(applied_to[-W:], applied_to[-1]), ctx)
+            second_acts = tile(applied_to[-W:], applied_to[-1])
+            if single is None:
+                return predict(thetas, second_start, second_acts, ctx)
+            single_thetas, single_starts = single
+            out = predict(
+                jnp.concatenate([thetas, single_thetas]),
+                jnp.concatenate([second_start, single_starts]),
+                jnp.concatenate(
+                    [second_acts, jnp.repeat(applied_to[-1][None], single_thetas.shape[0], 0)]
+                ),
+                ctx,
+            )
+            return out[: thetas.shape[0]], out[thetas.shape[0] :]
 
         def dynamics_fitness(members, window_predictions):
             if c.fitness == "paper":
@@ -656,9 +708,19 @@ class Learner(eqx.Module):
             q, probe_predictions, probe_first_leg = paper_and_probes()
             lin_center, lin_step = state.probe_center, state.probe_step
         else:
-            predictions = two_leg(
-                jnp.concatenate([jnp.repeat(members, W, axis=0), probes], axis=0), P, n_probe
-            )
+            rows = jnp.concatenate([jnp.repeat(members, W, axis=0), probes], axis=0)
+            if use_chains:
+                # the challengers and the GA's best, each one step from the estimated pose
+                # with its own carried velocities (docs/learner.md section 4)
+                chain_thetas = jnp.concatenate([self.challenger_set, theta_prev[None]])
+                chain_starts_now = (
+                    jnp.repeat(starts[-1][None], K1, 0)
+                    .at[:, jnp.array([2, 3, 5])]
+                    .set(state.chain_velocities)
+                )
+                predictions, chain_out = two_leg(rows, P, n_probe, (chain_thetas, chain_starts_now))
+            else:
+                predictions, chain_out = two_leg(rows, P, n_probe), None
             probe_predictions = predictions[P * W :]
             probe_first_leg = state.probe_first_leg  # unused: the chain runs within the step
             lin_center, lin_step = theta_prev, step_size
@@ -674,6 +736,56 @@ class Learner(eqx.Module):
             conflict = jnp.isfinite(fittest_window) & (
                 jnp.min(window_error) < c.conflict_ratio * fittest_window
             )
+        # velocity trap: the stored velocities are the GA's best's own predictions, so a
+        # wrong best can look right on the window. Chains that carry their own velocities
+        # cannot hide it: when a challenger's smoothed error is far below the best's, the
+        # velocities, the population and the evidence start again from the challenger.
+        if use_chains:
+            chain_ok = transition_valid[-1] & jnp.all(jnp.isfinite(chain_out), axis=1)
+            chain_residual = jax.vmap(fit.pose_error, (0, None))(chain_out, targets[-1])
+            chain_now = sum(chain_residual[:, i] ** 2 / variance[i] for i in range(3))
+            beta_chain = jnp.clip(ctx.dt / c.smoothing_time, 0.0, 1.0)
+            # the smoothing starts afresh after one smoothing time (the GA's best jumps
+            # about at first, and its chain with it) and the test runs after two
+            warmup = int(round(c.smoothing_time / float(ctx.dt)))
+            old_error = jnp.where(state.steps == warmup, jnp.inf, state.chain_error)
+            chain_error = jnp.where(
+                chain_ok,
+                jnp.where(
+                    jnp.isfinite(old_error),
+                    old_error + beta_chain * (chain_now - old_error),
+                    chain_now,
+                ),
+                old_error,
+            )
+            chain_velocities = jnp.where(
+                chain_ok[:, None],
+                chain_out[:, jnp.array([2, 3, 5])],
+                estimate[jnp.array([2, 3, 5])][None],
+            )
+            chain_history = jnp.concatenate(
+                [state.chain_history[:, 1:], chain_velocities[:-1, None]], axis=1
+            )
+            challenger = jnp.argmin(chain_error[:-1])
+            trapped = (
+                (state.steps >= 2 * warmup)
+                & jnp.isfinite(chain_error[-1])
+                & (chain_error[challenger] < c.conflict_ratio * chain_error[-1])
+            )
+            conflict = conflict | trapped
+            chain_velocities = chain_velocities.at[-1].set(
+                jnp.where(trapped, chain_velocities[challenger], chain_velocities[-1])
+            )
+            chain_error = chain_error.at[-1].set(
+                jnp.where(trapped, chain_error[challenger], chain_error[-1])
+            )
+        else:
+            chain_velocities, chain_error, chain_history = (
+                state.chain_velocities,
+                state.chain_error,
+                state.chain_history,
+            )
+            trapped = jnp.zeros((), bool)
         dyn_state = self.dynamics_population.tell(dyn_state, q)
         theta_best = dyn_state.best
 
@@ -719,6 +831,8 @@ class Learner(eqx.Module):
             finite, predicted_now[jnp.array([2, 3, 5])], estimate[jnp.array([2, 3, 5])]
         )
         velocities = velocities.at[-1].set(model_velocity)
+        if use_chains:  # out of the velocity trap: the challenger's own velocities
+            velocities = jnp.where(trapped, chain_history[challenger], velocities)
         learner_state_vec = jnp.stack(
             [pose[0], pose[1], model_velocity[0], model_velocity[1], pose[2], model_velocity[2]]
         )
@@ -826,6 +940,8 @@ class Learner(eqx.Module):
         )
         injected_control = self.policy.from_matrix(K_inverse)[None]
         random_member = operators.uniform_member(key_r, self.model.lower, self.model.upper)
+        if use_chains:
+            random_member = jnp.where(trapped, self.challenger_set[challenger], random_member)
         injected_dyn = random_member[None]
         if c.inject_estimate:
             injected_dyn = jnp.concatenate([injected_dyn, estimates.value[None]], axis=0)
@@ -869,6 +985,9 @@ class Learner(eqx.Module):
             switches=state.switches + switched.astype(jnp.int32),
             steps=state.steps + 1,
             evidence_resets=state.evidence_resets + conflict.astype(jnp.int32),
+            chain_velocities=chain_velocities,
+            chain_error=chain_error,
+            chain_history=chain_history,
             acting_gains=acting_gains,
             probe_center=theta_prev,
             probe_step=step_size,
@@ -885,6 +1004,7 @@ class Learner(eqx.Module):
             dynamics_fitness=dyn_state.best_fitness,
             control_fitness=ctrl_state.best_fitness,
             evidence_reset=conflict,
+            velocity_reset=trapped,
         )
         return new_state, action, info
 

@@ -1,5 +1,6 @@
 """What the accumulated evidence may claim (issue 3, Identifiability and Calibration): the
-robust covariance against a Monte Carlo reference, and evidence that the data contradict."""
+robust covariance against a Monte Carlo reference, evidence that the data contradict, and a
+model propped up by its own velocities."""
 
 import dataclasses
 import math
@@ -60,9 +61,7 @@ def test_robust_variance_matches_monte_carlo_under_heteroskedastic_noise():
         def body(carry, score):
             return accumulate_scores(*carry, score, jnp.ones(1), 0.0), None
 
-        (products, _), _ = jax.lax.scan(
-            body, (jnp.zeros((1, 2, 1, 2)), jnp.zeros((1, 2))), scores
-        )
+        (products, _), _ = jax.lax.scan(body, (jnp.zeros((1, 2, 1, 2)), jnp.zeros((1, 2))), scores)
         cov = spd_inverse(jnp.asarray(XtX) / variance)
         return robust_variance(cov, products, variance[None]), jnp.diagonal(cov)
 
@@ -76,15 +75,17 @@ def test_robust_variance_matches_monte_carlo_under_heteroskedastic_noise():
 
 
 class _Planted(Learner):
-    """A learner whose accumulated evidence starts confidently wrong: ``mu_w = 6 +- 0.05``
-    (what linearisations far from the truth made on a drive of ``benchmarks.learner_eval``
-    before the conflict test), with the whole dynamics population there."""
+    """A learner whose accumulated evidence starts confidently at ``THETA +- STD``, with the
+    whole dynamics population there."""
+
+    THETA = (5.0, 6.0)
+    STD = (1.0, 0.05)
 
     def init(self, key, observation):
         state = super().init(key, observation)
-        theta = jnp.array([5.0, 6.0])
+        theta = jnp.array(self.THETA)
         variance = 1e-6  # ~1 mm residuals in x
-        precision = jnp.diag(jnp.array([1.0, 1.0 / 0.05**2]))
+        precision = jnp.diag(1.0 / jnp.array(self.STD) ** 2)
         information = jnp.zeros((3, 2, 2)).at[0].set(precision * variance)
         members = jnp.broadcast_to(theta, state.dynamics.members.shape)
         return eqx.tree_at(
@@ -106,18 +107,51 @@ class _Planted(Learner):
         )
 
 
+class _PlantedSlide(_Planted):
+    """The trap of a seed of ``make run``: little lateral friction, too much wheel friction
+    (the model slides sideways where the rover does not, and the wheels grip for it)."""
+
+    THETA = (0.65, 2.0)
+    STD = (0.05, 0.05)
+
+
+def _run_planted(cls, scenario, key, steps, flag, **config):
+    """The final ``mu_w`` and on how many steps the info ``flag`` was set."""
+    base = Learner.for_scenario(scenario, dataclasses.replace(LearnerConfig(), **config))
+    learner = cls(**{f.name: getattr(base, f.name) for f in dataclasses.fields(base)})
+    trace = simulate(scenario, learner, jax.random.key(key), jnp.asarray(100.0), steps).trace
+    mu_w = float(trace.controller.estimates.value[-1, 1])
+    return mu_w, int(np.asarray(getattr(trace.controller, flag)).sum())
+
+
 @pytest.mark.parametrize("conflict_ratio", [0.25, 0.0])
 def test_evidence_the_data_contradict_is_discarded(conflict_ratio):
+    # mu_w = 6 +- 0.05 against a true 0.6: what linearisations far from the truth made on a
+    # drive of benchmarks.learner_eval before the conflict test
     scenario = Scenario.paper().replace(slope=math.radians(20.0), mu_s=3.0, mu_w=0.6)
-    config = dataclasses.replace(LearnerConfig(), conflict_ratio=conflict_ratio)
-    base = Learner.for_scenario(scenario, config)
-    learner = _Planted(**{f.name: getattr(base, f.name) for f in dataclasses.fields(base)})
-    result = simulate(scenario, learner, jax.random.key(5), jnp.asarray(100.0), 150)
-    mu_w = float(result.trace.controller.estimates.value[-1, 1])
-    resets = int(np.asarray(result.trace.controller.evidence_reset).sum())
+    mu_w, resets = _run_planted(
+        _Planted, scenario, 5, 150, "evidence_reset", conflict_ratio=conflict_ratio
+    )
     if conflict_ratio:
         assert resets >= 1
         assert mu_w == pytest.approx(0.6, rel=0.05)
     else:  # without the test the planted evidence pins the population far from the truth
         assert resets == 0
         assert abs(mu_w - 0.6) > 1.0
+
+
+@pytest.mark.parametrize("challengers", [16, 0])
+def test_a_model_propped_up_by_its_own_velocities_is_replaced(challengers):
+    # The stored velocities are the GA's best's own predictions; with mu_s = 0.65, mu_w = 2
+    # they make the wrong model fit the window, and the window conflict test alone does not
+    # get out (it fires, the velocities stay). Challengers carrying their own velocities do.
+    scenario = Scenario.paper()
+    mu_w, escapes = _run_planted(
+        _PlantedSlide, scenario, 1, 200, "velocity_reset", challengers=challengers
+    )
+    if challengers:
+        assert escapes >= 1
+        assert mu_w == pytest.approx(1.0, rel=0.05)
+    else:
+        assert escapes == 0
+        assert mu_w > 1.5
