@@ -27,7 +27,6 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from .. import sensing
@@ -391,18 +390,11 @@ class Learner(eqx.Module):
         """``(K, D)`` fixed challengers: a Halton set ``u`` in ``[0, 1]^D`` mapped to
         ``lower + (upper - lower) u^2`` (denser near the lower bounds, where friction
         coefficients usually lie)."""
+        from scipy.stats import qmc
+
         K, D = self.config.challengers, self.model.lower.shape[0]
-        primes = [2, 3, 5, 7, 11, 13, 17, 19, 23, 29][:D]
-
-        def radical_inverse(i, b):
-            f, r = 1.0, 0.0
-            while i > 0:
-                f /= b
-                r += f * (i % b)
-                i //= b
-            return r
-
-        u = np.array([[radical_inverse(i + 1, b) for b in primes] for i in range(K)])
+        # the unscrambled sequence starts at the origin: skip it
+        u = qmc.Halton(d=D, scramble=False).random(K + 1)[1:]
         return self.model.lower + (self.model.upper - self.model.lower) * jnp.asarray(u**2)
 
     @property
