@@ -96,9 +96,11 @@ _AT_MOST_ONE = {
     "learner.crossover_rate",
     "learner.evidence_forgetting",
     "learner.evidence_unexcited_rate",
+    "learner.score_correlation",
+    "learner.conflict_ratio",
 }
 _CHOICES = {"learner.fitness": ("window", "paper")}
-_SIGNED = {"run.train_seed", "network.burn_in", "network.refine"}
+_SIGNED = {"run.train_seed", "network.burn_in", "network.refine", "learner.challengers"}
 
 
 def _plain(value):
