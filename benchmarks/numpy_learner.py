@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.stats import t as t_dist
 
 from terralearn.learn import LearnerConfig
 from terralearn.scenario import Scenario
@@ -186,6 +187,7 @@ class NumpyLearner:
         self.gradient = np.zeros((3, 2))
         self.residual_ss = np.zeros(3)
         self.residual_count = 0.0
+        self.located_count = 0.0
         self.residual_lag = np.zeros(3)
         self.residual_prev = np.zeros(3)
         self.score_products = np.zeros((3, 2, 3, 2))
@@ -343,7 +345,12 @@ class NumpyLearner:
         self.score_trail = score + past
         meat = np.einsum("cdef,c,e->df", self.score_products, 1 / variance, 1 / variance)
         robust = np.diag(cov @ meat @ cov)
-        half = 1.96 * np.sqrt(np.maximum(np.maximum(np.diag(cov), robust), 0))
+        # every step located (the paper configuration has no range test): Student's t with
+        # the forgotten count of steps, less one, as degrees of freedom
+        self.located_count = np.max(gate) * self.located_count + float(finite)
+        dof = self.located_count - 1.0
+        quantile = np.inf if dof < 1 else (1.96 if dof >= 65 else t_dist.ppf(0.975, np.floor(dof)))
+        half = quantile * np.sqrt(np.maximum(np.maximum(np.diag(cov), robust), 0))
         inside = (theta >= self.lower_d) & (theta <= self.upper_d)
         identifiable = inside & (half <= c.identifiable_rel_width * np.maximum(np.abs(theta), 1e-3))
         theta_model = np.where(identifiable, theta, theta_best)

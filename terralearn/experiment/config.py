@@ -99,6 +99,8 @@ _AT_MOST_ONE = {
     "learner.score_correlation",
     "learner.conflict_ratio",
 }
+#: keys that must be strictly above 1 (a factor)
+_ABOVE_ONE = {"learner.range_factor"}
 _CHOICES = {"learner.fitness": ("window", "paper")}
 _SIGNED = {"run.train_seed", "network.burn_in", "network.refine", "learner.challengers"}
 
@@ -136,6 +138,8 @@ def _check_number(key: str, value, like):
         raise ConfigError(f"{key}: must be >= 0, got {value}")
     if key in _AT_MOST_ONE and value > 1:
         raise ConfigError(f"{key}: must be <= 1, got {value}")
+    if key in _ABOVE_ONE and value <= 1:
+        raise ConfigError(f"{key}: must be > 1, got {value}")
     return value
 
 

@@ -27,6 +27,7 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from .. import sensing
@@ -98,6 +99,14 @@ class LearnerConfig(eqx.Module):
         other's error (docs/learner.md section 4): the velocities are replaced by that
         challenger's, it is injected into the population and the evidence is discarded.
         0 disables.
+    range_test : count a step's information on a coefficient only where the step locates it
+        from both sides: scaling the coefficient by ``range_factor`` up and down (from the
+        linearisation point) must each worsen the step's whitened squared prediction error by
+        at least ``range_margin``. A stick/slip coefficient is a hinge: where the truth
+        sticks, any value above the sticking threshold predicts the same, and a model below
+        it slips where the truth does not; the local curvature there is one-sided and, added
+        to the evidence as a quadratic, gives a narrow interval at the threshold instead of
+        the truth's lower bound (docs/learner.md section 4).
     evidence_weight : weight of the accumulated evidence (its Gauss-Newton quadratic)
         beside the window errors in the window fitness.
     generations_per_step : GA generations per control period (1, the paper's); further
@@ -146,6 +155,9 @@ class LearnerConfig(eqx.Module):
     score_correlation: float = 0.7
     conflict_ratio: float = 0.25
     challengers: int = eqx.field(static=True, default=16)
+    range_test: bool = eqx.field(static=True, default=True)
+    range_factor: float = 2.0
+    range_margin: float = 1.0
     gain_smoothing_time: float = 0.0
 
     @classmethod
@@ -163,6 +175,8 @@ class LearnerConfig(eqx.Module):
             control_horizon=2,
             control_starts=1,
             inject_estimate=False,
+            # the range test needs the window's two-leg chain to stay cheap; Eq. 4 as printed
+            range_test=False,
         )
 
 
@@ -195,6 +209,12 @@ class LearnerState(eqx.Module):
     residual_prev: Float[Array, " C"]  # the last transition's residual (0 if none)
     score_products: Float[Array, "C D C D"]  # robust covariance's meat: sum of score products
     score_trail: Float[Array, "C D"]  # kernel-weighted sum of the past scores
+    # the same four from the located information only (the range test): what is reported
+    located_information: Float[Array, "C D D"]
+    located_gradient: Float[Array, "C D"]
+    located_products: Float[Array, "C D C D"]
+    located_trail: Float[Array, "C D"]
+    located_count: Float[Array, " D"]  # located steps per coefficient (forgotten likewise)
     prediction_error: Float[Array, ""]  # smoothed one-step position error [m]
     tracking_error: Float[Array, ""]  # smoothed predicted tracking error [m]
     learned_active: Bool[Array, ""]
@@ -226,6 +246,7 @@ class LearnerInfo(eqx.Module):
     control_fitness: Float[Array, ""]
     evidence_reset: Bool[Array, ""]  # this step's window contradicted the evidence
     velocity_reset: Bool[Array, ""]  # a challenger's own velocities replaced the stored ones
+    located: Bool[Array, " D"]  # the range test: this step's information on each counted
 
 
 def _strong(leaf):
@@ -297,6 +318,21 @@ def robust_variance(cov, products, variance):
             for d in range(D)
         ]
     )
+
+
+_T_TABLE = 64
+
+
+def t_quantile(dof):
+    """97.5% quantile of Student's t with ``dof`` degrees of freedom (rounded down; a table
+    from SciPy up to 64, the normal's 1.96 beyond; ``inf`` below 1): the 95% interval of a
+    coefficient estimated from few located steps, a slide of a few control periods, is
+    far wider than the normal's."""
+    from scipy.stats import t
+
+    table = jnp.asarray(t.ppf(0.975, np.arange(1, _T_TABLE + 1)), jnp.float32)
+    index = jnp.clip(jnp.floor(dof).astype(jnp.int32) - 1, 0, _T_TABLE - 1)
+    return jnp.where(dof < 1.0, jnp.inf, jnp.where(dof >= _T_TABLE + 1, 1.96, table[index]))
 
 
 def _probe_step(theta):
@@ -402,6 +438,13 @@ class Learner(eqx.Module):
         c = self.config
         return max(c.window, c.inverse_window, c.dynamics_horizon) + 1
 
+    @property
+    def probe_count(self) -> int:
+        """Rows of the evidence probes: the centre, +-step per coefficient (central
+        differences) and, with the range test, up and down by ``range_factor``."""
+        D = self.model.lower.shape[0]
+        return (4 if self.config.range_test else 2) * D + 1
+
     # ------------------------------------------------------------------ init
     def init(self, key: Key, observation: Observation) -> LearnerState:
         key, key_d, key_c = jax.random.split(key, 3)
@@ -428,6 +471,11 @@ class Learner(eqx.Module):
             residual_prev=jnp.zeros((3,)),
             score_products=jnp.zeros((3, D, 3, D)),
             score_trail=jnp.zeros((3, D)),
+            located_information=jnp.zeros((3, D, D)),
+            located_gradient=jnp.zeros((3, D)),
+            located_products=jnp.zeros((3, D, 3, D)),
+            located_trail=jnp.zeros((3, D)),
+            located_count=jnp.zeros((D,)),
             prediction_error=jnp.asarray(jnp.inf),
             tracking_error=jnp.asarray(jnp.inf),
             learned_active=jnp.zeros((), bool),
@@ -442,33 +490,41 @@ class Learner(eqx.Module):
             # inside the bounds (no transition is scored at the first step anyway)
             probe_center=centre,
             probe_step=_probe_step(centre),
-            probe_first_leg=jnp.zeros((2 * D + 1, 6)),
+            probe_first_leg=jnp.zeros((self.probe_count, 6)),
         )
 
     # ------------------------------------------------------------ estimates
-    def _residual_variance(self, state: LearnerState):
+    def _residual_variance(self, state: LearnerState, inflated=True):
+        """Per-component residual variance; ``inflated``: times the AR(1) correction of the
+        effective sample size (for the information), else one step's (for the range test)."""
         D = self.model.lower.shape[0]
         n = jnp.maximum(state.residual_count, 1.0)
         floor = jnp.array([1e-10, 1e-10, 1e-11])  # below any sensor's noise [m^2, m^2, rad^2]
         variance = jnp.maximum(state.residual_ss / jnp.maximum(n - D, 1.0), floor)
+        if not inflated:
+            return variance
         return variance * correlation_inflation(state.residual_lag, state.residual_ss)
 
     def _information(self, state: LearnerState, variance):
         return jnp.sum(state.information / variance[:, None, None], axis=0)
 
-    def _evidence_system(self, state: LearnerState, variance):
-        """The accumulated evidence's normal equations with the weak prior: ``(A, b)``."""
+    def _system(self, information, gradient, variance):
+        """Normal equations of accumulated evidence with the weak prior: ``(A, b)``."""
         span = self.model.upper - self.model.lower
         prior_precision = 1.0 / span**2
         prior_mean = 0.5 * (self.model.upper + self.model.lower)
-        A = self._information(state, variance) + jnp.diag(prior_precision)
-        b = jnp.sum(state.gradient / variance[:, None], axis=0) + prior_precision * prior_mean
+        A = jnp.sum(information / variance[:, None, None], axis=0) + jnp.diag(prior_precision)
+        b = jnp.sum(gradient / variance[:, None], axis=0) + prior_precision * prior_mean
         return A, b
 
     def estimates(self, state: LearnerState) -> Estimates:
         """Coefficient estimates from the accumulated one-step prediction errors
         (Gauss-Newton information with per-component residual variances, a weak prior of
         one bound range) and the GA's best member where the data do not identify them.
+
+        What is reported (value, interval, identifiability) comes from the located
+        information, the steps that passed the range test; ``evidence`` is the solution
+        from all the information, which the window fitness uses to guide the search.
 
         The standard error is the larger of the model-based one and the robust (sandwich)
         one, ``A^-1 M A^-1`` with ``M`` the kernel-weighted products of the per-step scores:
@@ -478,12 +534,14 @@ class Learner(eqx.Module):
         interval is the whole bound range."""
         D = self.model.lower.shape[0]
         variance = self._residual_variance(state)
-        A, b = self._evidence_system(state, variance)
+        A, b = self._system(state.information, state.gradient, variance)
+        evidence = jnp.clip(fit.spd_inverse(A) @ b, self.model.lower, self.model.upper)
+        A, b = self._system(state.located_information, state.located_gradient, variance)
         cov = fit.spd_inverse(A)
         theta = cov @ b
-        robust_var = robust_variance(cov, state.score_products, variance)
+        robust_var = robust_variance(cov, state.located_products, variance)
         std = jnp.sqrt(jnp.maximum(jnp.maximum(jnp.diagonal(cov), robust_var), 0.0))
-        half = 1.96 * std
+        half = t_quantile(state.located_count - 1.0) * std
         scale = jnp.maximum(jnp.abs(theta), 1e-3)
         inside = (theta >= self.model.lower) & (theta <= self.model.upper)
         identifiable = (half <= self.config.identifiable_rel_width * scale) & (
@@ -491,16 +549,22 @@ class Learner(eqx.Module):
         )
         identifiable &= inside
         ga = state.dynamics.best
-        value = jnp.where(identifiable, theta, ga)
-        # not identifiable: the curvature interval widened to hold the GA's best; the whole
-        # range where the solution left the bounds
-        low = jnp.where(identifiable, theta - half, jnp.minimum(theta - half, ga))
-        high = jnp.where(identifiable, theta + half, jnp.maximum(theta + half, ga))
+        if self.config.range_test:
+            # not identifiable: the GA's best, held to the located interval (the located
+            # steps each bracket the coefficient, so a best outside is contradicted there)
+            value = jnp.where(identifiable, theta, jnp.clip(ga, theta - half, theta + half))
+            low, high = theta - half, theta + half
+        else:
+            # not identifiable: the curvature interval (from every step, one-sided ones
+            # too) widened to hold the GA's best
+            value = jnp.where(identifiable, theta, ga)
+            low = jnp.where(identifiable, theta - half, jnp.minimum(theta - half, ga))
+            high = jnp.where(identifiable, theta + half, jnp.maximum(theta + half, ga))
+        # the whole range where the solution left the bounds
         low = jnp.clip(jnp.where(inside, low, self.model.lower), self.model.lower, self.model.upper)
         high = jnp.clip(
             jnp.where(inside, high, self.model.upper), self.model.lower, self.model.upper
         )
-        evidence = jnp.clip(theta, self.model.lower, self.model.upper)
         return Estimates(
             value=value, low=low, high=high, std=std, identifiable=identifiable, evidence=evidence
         )
@@ -558,12 +622,17 @@ class Learner(eqx.Module):
         step_size = _probe_step(theta_prev)
 
         def probes_around(center, step):
-            return center + jnp.concatenate(
-                [jnp.zeros((1, D)), jnp.diag(step), -jnp.diag(step)], axis=0
-            )
+            offsets = [jnp.zeros((1, D)), jnp.diag(step), -jnp.diag(step)]
+            if c.range_test:  # up and down by range_factor (from 0.1 at least)
+                scale = jnp.maximum(jnp.abs(center), 0.1)
+                offsets += [
+                    jnp.diag((c.range_factor - 1.0) * scale),
+                    -jnp.diag((1.0 - 1.0 / c.range_factor) * scale),
+                ]
+            return center + jnp.concatenate(offsets, axis=0)
 
         probes = probes_around(theta_prev, step_size)
-        n_probe = 2 * D + 1
+        n_probe = self.probe_count
         use_chains = c.fitness != "paper" and c.challengers > 0
         K1 = c.challengers + 1
         predict = jax.vmap(self.model.predict, (0, 0, 0, None))
@@ -786,36 +855,97 @@ class Learner(eqx.Module):
         predicted_now = probe_predictions[0]
         r0 = fit.pose_error(predicted_now, targets[-1])
         plus = jax.vmap(fit.pose_error, (0, None))(probe_predictions[1 : D + 1], targets[-1])
-        minus = jax.vmap(fit.pose_error, (0, None))(probe_predictions[D + 1 :], targets[-1])
+        minus = jax.vmap(fit.pose_error, (0, None))(
+            probe_predictions[D + 1 : 2 * D + 1], targets[-1]
+        )
         J = ((plus - minus) / (2.0 * lin_step[:, None])).T  # (3, D)
         finite = has_transition & jnp.all(jnp.isfinite(r0)) & jnp.all(jnp.isfinite(J))
         J = jnp.where(finite, J, 0.0)
+        if c.range_test:
+            # the step locates coefficient d from both sides only if moving it by the
+            # factor either way worsens the prediction by the margin (a hinge does not)
+            one_step = self._residual_variance(state, inflated=False)
+
+            def whitened(r):
+                return sum(r[..., i] ** 2 / one_step[i] for i in range(3))
+
+            far = jax.vmap(fit.pose_error, (0, None))(probe_predictions[2 * D + 1 :], targets[-1])
+            worse = whitened(far) >= whitened(r0) + c.range_margin  # NaN: False
+            located = worse[:D] & worse[D:]
+        else:
+            located = jnp.ones((D,), bool)
         r0 = jnp.where(finite, r0, 0.0)
         keep = jnp.where(conflict, 0.0, c.evidence_forgetting)
-        gate = jnp.where(
-            conflict,
-            0.0,
-            forgetting_gate(state.information, J, c.evidence_forgetting, c.evidence_unexcited_rate),
-        )
-        information = gate[:, None, None] * state.information + jnp.einsum("cd,ce->cde", J, J)
-        gradient = gate[:, None] * state.gradient + J * (J @ lin_center - r0)[:, None]
         residual_ss = keep * state.residual_ss + r0**2
         residual_count = keep * state.residual_count + finite.astype(float)
         residual_lag = keep * state.residual_lag + r0 * state.residual_prev
-        # robust covariance: this step's score J_c e_c (C, D) with the residual e at the
-        # updated evidence estimate, its product with itself and with the kernel-weighted
-        # past scores; forgotten as the information is (squared: a weight w on a squared
-        # residual weighs its score product by w^2)
         updated = eqx.tree_at(
-            lambda s: (s.information, s.gradient, s.residual_ss, s.residual_count, s.residual_lag),
+            lambda s: (s.residual_ss, s.residual_count, s.residual_lag),
             state,
-            (information, gradient, residual_ss, residual_count, residual_lag),
+            (residual_ss, residual_count, residual_lag),
         )
-        A_now, b_now = self._evidence_system(updated, self._residual_variance(updated))
-        theta_now = fit.spd_inverse(A_now) @ b_now
-        e = r0 + sum(J[:, d] * (theta_now[d] - lin_center[d]) for d in range(D))
-        score_products, score_trail = accumulate_scores(
-            state.score_products, state.score_trail, J * e[:, None], gate, c.score_correlation
+        variance_now = self._residual_variance(updated)
+
+        def accumulate(information, gradient, products, trail, J_used, discard):
+            """The evidence with this step's (possibly masked) Jacobian: information and
+            gradient forgotten through the excitation gate; the robust covariance's meat
+            from this step's score J_c e_c (C, D) with the residual e at the updated
+            estimate (the full Jacobian predicts it), its product with itself and with the
+            kernel-weighted past scores, forgotten as the information is (squared: a weight
+            w on a squared residual weighs its score product by w^2)."""
+            gate = forgetting_gate(
+                information, J_used, c.evidence_forgetting, c.evidence_unexcited_rate
+            )
+            gate = jnp.where(discard, 0.0, gate)
+            information = gate[:, None, None] * information + jnp.einsum(
+                "cd,ce->cde", J_used, J_used
+            )
+            gradient = gate[:, None] * gradient + J_used * (J_used @ lin_center - r0)[:, None]
+            A_now, b_now = self._system(information, gradient, variance_now)
+            theta_now = fit.spd_inverse(A_now) @ b_now
+            e = r0 + sum(J[:, d] * (theta_now[d] - lin_center[d]) for d in range(D))
+            products, trail = accumulate_scores(
+                products, trail, J_used * e[:, None], gate, c.score_correlation
+            )
+            return information, gradient, products, trail, gate
+
+        information, gradient, score_products, score_trail, gate = accumulate(
+            state.information, state.gradient, state.score_products, state.score_trail, J, conflict
+        )
+        if c.range_test:
+            # kept through a conflict: a step is located only where its linearisation point
+            # is within the range factor of what the step itself prefers, so the far
+            # linearisations that a conflict discards never entered it
+            located_evidence = accumulate(
+                state.located_information,
+                state.located_gradient,
+                state.located_products,
+                state.located_trail,
+                jnp.where(located[None, :], J, 0.0),
+                jnp.zeros((), bool),
+            )
+        else:  # every step located: the same evidence
+            located_evidence = (information, gradient, score_products, score_trail, gate)
+        located_count = jnp.max(located_evidence[-1]) * state.located_count + (
+            located & finite
+        ).astype(float)
+        located_evidence = located_evidence[:-1]
+        updated = eqx.tree_at(
+            lambda s: (
+                s.information,
+                s.gradient,
+                s.score_products,
+                s.score_trail,
+                s.located_information,
+                s.located_gradient,
+                s.located_products,
+                s.located_trail,
+                s.located_count,
+            ),
+            updated,
+            (information, gradient, score_products, score_trail)
+            + tuple(located_evidence)
+            + (located_count,),
         )
 
         # model-based velocity at this step (the learned model's one-step prediction)
@@ -840,13 +970,7 @@ class Learner(eqx.Module):
         prediction_error = smooth(state.prediction_error, step_error, finite)
 
         # 3. control population: roll the learned model n steps ahead
-        estimates = self.estimates(
-            eqx.tree_at(
-                lambda s: (s.score_products, s.dynamics),
-                updated,
-                (score_products, dyn_state),
-            )
-        )
+        estimates = self.estimates(eqx.tree_at(lambda s: s.dynamics, updated, dyn_state))
         theta_model = estimates.value
         obs_learner = observe(
             self.track,
@@ -970,6 +1094,11 @@ class Learner(eqx.Module):
             residual_prev=r0,
             score_products=score_products,
             score_trail=score_trail,
+            located_information=updated.located_information,
+            located_gradient=updated.located_gradient,
+            located_products=updated.located_products,
+            located_trail=updated.located_trail,
+            located_count=located_count,
             prediction_error=prediction_error,
             tracking_error=tracking_error,
             learned_active=active,
@@ -997,6 +1126,7 @@ class Learner(eqx.Module):
             control_fitness=ctrl_state.best_fitness,
             evidence_reset=conflict,
             velocity_reset=trapped,
+            located=located & finite,
         )
         return new_state, action, info
 

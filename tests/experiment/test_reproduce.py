@@ -113,6 +113,8 @@ def test_refuses_to_overwrite_and_force_gives_the_same_numbers(run_dir, tmp_path
         ("[learner]\ncrossover_rate = 1.5\n", "learner.crossover_rate"),
         ("[learner]\nconflict_ratio = 2.0\n", "learner.conflict_ratio"),
         ("[learner]\nchallengers = -1\n", "learner.challengers"),
+        ("[learner]\nrange_factor = 1.0\n", "learner.range_factor"),
+        ("[learner]\nrange_test = 1\n", "learner.range_test"),
         ("[scenario]\nslope_deg = 75.0\n", "scenario.slope_deg"),
         ("[scenario.vehicle]\nmass = -1.0\n", "scenario.vehicle.mass"),
         ("[network]\nepisodes = 0\n", "network.episodes"),
@@ -137,7 +139,12 @@ def test_config_parse_applies_every_table():
             "run": {"seeds": 3},
             "scenario": {"slope_deg": 20.0, "mu_w": 0.6, "vehicle": {"mass": 2.0}},
             "baseline": {"speed_gain": 5.0},
-            "learner": {"window": 6, "challengers": 0, "state_weights": [1, 1, 0, 0, 1, 0]},
+            "learner": {
+                "window": 6,
+                "challengers": 0,
+                "range_test": False,
+                "state_weights": [1, 1, 0, 0, 1, 0],
+            },
             "network": {"episodes": 32},
         }
     )
@@ -145,6 +152,7 @@ def test_config_parse_applies_every_table():
     assert abs(float(config.scenario.terrain.slope) - 0.349066) < 1e-5
     assert float(config.scenario.vehicle.mass) == 2.0 and config.learner.window == 6
     assert config.learner.challengers == 0  # 0 disables the challengers
+    assert config.learner.range_test is False
     assert config.network.episodes == 32
     assert config.to_dict()["learner"]["state_weights"] == [1.0, 1.0, 0.0, 0.0, 1.0, 0.0]
 

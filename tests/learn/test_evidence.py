@@ -75,8 +75,8 @@ def test_robust_variance_matches_monte_carlo_under_heteroskedastic_noise():
 
 
 class _Planted(Learner):
-    """A learner whose accumulated evidence starts confidently at ``THETA +- STD``, with the
-    whole dynamics population there."""
+    """A learner whose accumulated evidence (all and located) starts confidently at
+    ``THETA +- STD``, with the whole dynamics population there."""
 
     THETA = (5.0, 6.0)
     STD = (1.0, 0.05)
@@ -92,12 +92,16 @@ class _Planted(Learner):
             lambda s: (
                 s.information,
                 s.gradient,
+                s.located_information,
+                s.located_gradient,
                 s.residual_ss,
                 s.residual_count,
                 s.dynamics.members,
             ),
             state,
             (
+                information,
+                jnp.einsum("cde,e->cd", information, theta),
                 information,
                 jnp.einsum("cde,e->cd", information, theta),
                 jnp.array([8e-6, 8e-6, 8e-7]),
@@ -155,3 +159,43 @@ def test_a_model_propped_up_by_its_own_velocities_is_replaced(challengers):
     else:
         assert escapes == 0
         assert mu_w > 1.5
+
+
+def test_t_quantile_is_students():
+    from scipy.stats import t
+
+    from terralearn.learn.learner import t_quantile
+
+    for dof in (1.0, 2.0, 4.5, 30.0, 64.0):
+        assert float(t_quantile(jnp.asarray(dof))) == pytest.approx(
+            t.ppf(0.975, math.floor(dof)), rel=1e-5
+        )
+    assert float(t_quantile(jnp.asarray(500.0))) == pytest.approx(1.96)
+    assert float(t_quantile(jnp.asarray(0.5))) == np.inf
+
+
+@pytest.mark.parametrize("range_test", [True, False])
+def test_a_sticking_coefficient_is_not_claimed(range_test):
+    # Slick terrain (15 deg, mu_s = 2, mu_w = 0.4), seed 9 of benchmarks.learner_eval: the
+    # rover's lateral contacts slip on a few control periods in 120 s, so the drive bounds
+    # mu_s from below and little more. The model slides sideways wherever its mu_s is below what the
+    # drive needs, and the one-sided curvature there made a narrow interval at that
+    # threshold (0.97-1.11 against the true 2 here); the range test keeps those steps out of
+    # what is reported, and mu_w, which the baseline's wheel-rate jumps locate, stays found.
+    scenario = Scenario.paper().replace(slope=math.radians(15.0), mu_s=2.0, mu_w=0.4)
+    learner = Learner.for_scenario(
+        scenario, dataclasses.replace(LearnerConfig(), range_test=range_test)
+    )
+    key = jax.random.split(jax.random.key(0), 10)[9]
+    trace = simulate(scenario, learner, key, jnp.asarray(100.0), 600).trace
+    est = trace.controller.estimates
+    low, high = np.asarray(est.low[-1]), np.asarray(est.high[-1])
+    slid = np.asarray(trace.slipping)[:, [1, 3]].any(axis=1).sum()
+    assert slid <= 10
+    if range_test:
+        assert low[0] <= 2.0 <= high[0]
+        assert not bool(est.identifiable[-1, 0])
+        assert float(est.value[-1, 1]) == pytest.approx(0.4, rel=0.05)
+        assert bool(est.identifiable[-1, 1])
+    else:
+        assert not low[0] <= 2.0 <= high[0]
