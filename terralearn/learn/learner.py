@@ -99,14 +99,15 @@ class LearnerConfig(eqx.Module):
         other's error (docs/learner.md section 4): the velocities are replaced by that
         challenger's, it is injected into the population and the evidence is discarded.
         0 disables.
-    range_test : count a step's information on a coefficient only where the step locates it
-        from both sides: scaling the coefficient by ``range_factor`` up and down (from the
-        linearisation point) must each worsen the step's whitened squared prediction error by
-        at least ``range_margin``. A stick/slip coefficient is a hinge: where the truth
-        sticks, any value above the sticking threshold predicts the same, and a model below
-        it slips where the truth does not; the local curvature there is one-sided and, added
-        to the evidence as a quadratic, gives a narrow interval at the threshold instead of
-        the truth's lower bound (docs/learner.md section 4).
+    range_test : window fitness (default): report a coefficient from the steps that locate it
+        from both sides only, where scaling it by ``range_factor`` up and down (from the
+        linearisation point) each worsen the step's whitened squared prediction error by at
+        least ``range_margin``; the search keeps the evidence of every step. A stick/slip
+        coefficient is a hinge: where the truth sticks, any value above the sticking
+        threshold predicts the same, and a model below it slips where the truth does not;
+        the local curvature there is one-sided and, added to the evidence as a quadratic,
+        gives a narrow interval at the threshold instead of the truth's lower bound
+        (docs/learner.md section 4).
     evidence_weight : weight of the accumulated evidence (its Gauss-Newton quadratic)
         beside the window errors in the window fitness.
     generations_per_step : GA generations per control period (1, the paper's); further
@@ -175,7 +176,7 @@ class LearnerConfig(eqx.Module):
             control_horizon=2,
             control_starts=1,
             inject_estimate=False,
-            # the range test needs the window's two-leg chain to stay cheap; Eq. 4 as printed
+            # reports from every step, as before the range test (docs/learner.md section 4)
             range_test=False,
         )
 
