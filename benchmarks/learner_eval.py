@@ -33,6 +33,8 @@ TERRAINS = {
     "icy": dict(slope=20.0, mu_s=3.0, mu_w=0.6),
     "steep": dict(slope=40.0, mu_s=6.0, mu_w=1.5),
     "slick": dict(slope=15.0, mu_s=2.0, mu_w=0.4),
+    # lateral friction low enough that the rover slides sideways (not in the default set)
+    "sliding": dict(slope=20.0, mu_s=0.8, mu_w=1.0),
 }
 
 
