@@ -33,8 +33,12 @@ TERRAINS = {
     "icy": dict(slope=20.0, mu_s=3.0, mu_w=0.6),
     "steep": dict(slope=40.0, mu_s=6.0, mu_w=1.5),
     "slick": dict(slope=15.0, mu_s=2.0, mu_w=0.4),
-    # lateral friction low enough that the rover slides sideways (not in the default set)
+    # lateral friction low enough that the rover slides sideways (not in the default set):
+    # on 'sliding' only once the learned policy drives (never in the first 60 s), on 'skid'
+    # and 'glaze' in about 3 of every 4 control periods from the start
     "sliding": dict(slope=20.0, mu_s=0.8, mu_w=1.0),
+    "skid": dict(slope=30.0, mu_s=0.6, mu_w=1.0),
+    "glaze": dict(slope=30.0, mu_s=0.4, mu_w=0.6),
 }
 
 
@@ -58,7 +62,8 @@ def evaluate(name, terrain, seeds, laps, config):
     active = np.asarray(res.trace.active)
     k60 = int(round(60.0 / float(scenario.dt)))
     rows = {}
-    within, cover60, cover_end, id_end, switch, j_tc, t_cs = [], [], [], [], [], [], []
+    within, both, lateral = [], [], []
+    cover60, cover_end, id_end, switch, j_tc, t_cs = [], [], [], [], [], []
     cover_time, mu_s_ok = [], []
     resets = np.asarray(res.trace.controller.evidence_reset).sum(axis=1)
     escapes = np.asarray(res.trace.controller.velocity_reset).sum(axis=1)
@@ -67,6 +72,9 @@ def evaluate(name, terrain, seeds, laps, config):
         n = int(active[s].sum())
         rel = np.abs(value[s, k60:n, 1] - truth[1]) / truth[1]
         within.append(bool(np.all(rel <= 0.05)))
+        rel_both = np.abs(value[s, k60:n] - truth) / truth
+        both.append(bool(np.all(rel_both <= 0.05)))
+        lateral.append(np.asarray(res.trace.slipping[s, :k60])[:, [1, 3]].any(axis=1).mean())
         cover60.append((low[s, k60] <= truth) & (truth <= high[s, k60]))
         cover_end.append((low[s, n - 1] <= truth) & (truth <= high[s, n - 1]))
         id_end.append(ident[s, n - 1])
@@ -88,6 +96,8 @@ def evaluate(name, terrain, seeds, laps, config):
     cover60, cover_end, id_end = np.array(cover60), np.array(cover_end), np.array(id_end)
     ratio = np.asarray(res.metrics.J_tot) / np.asarray(ref.metrics.J_tot)
     rows["mu_w within 5% from 60 s on"] = f"{np.mean(within):.0%}"
+    rows["mu_s and mu_w within 5% from 60 s on"] = f"{np.mean(both):.0%}"
+    rows["periods with a lateral slide in the first 60 s, median"] = f"{np.median(lateral):.0%}"
     rows["95% CI coverage mu_s, mu_w at 60 s"] = (
         f"{cover60[:, 0].mean():.0%}, {cover60[:, 1].mean():.0%}"
     )

@@ -98,11 +98,18 @@ _AT_MOST_ONE = {
     "learner.evidence_unexcited_rate",
     "learner.score_correlation",
     "learner.conflict_ratio",
+    "learner.line_ratio",
 }
 #: keys that must be strictly above 1 (a factor)
 _ABOVE_ONE = {"learner.range_factor"}
 _CHOICES = {"learner.fitness": ("window", "paper")}
-_SIGNED = {"run.train_seed", "network.burn_in", "network.refine", "learner.challengers"}
+_SIGNED = {
+    "run.train_seed",
+    "network.burn_in",
+    "network.refine",
+    "learner.challengers",
+    "learner.line_challengers",
+}
 
 
 def _plain(value):

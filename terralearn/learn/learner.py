@@ -99,6 +99,21 @@ class LearnerConfig(eqx.Module):
         other's error (docs/learner.md section 4): the velocities are replaced by that
         challenger's, it is injected into the population and the evidence is discarded.
         0 disables.
+    line_challengers : window fitness only: this many more challengers per coefficient
+        (15), on the lines through the GA's best: coefficient ``d`` set to
+        ``lower + (upper - lower) r^l`` for ``l = 0 .. L - 1``, a geometric ladder over a
+        factor ``2^7`` towards the lower bound (``r = 2^(-7 / (L - 1))``; on ``[0, 20]``:
+        20 down to 0.16 in steps of 2^0.5), the other coefficients the best's. A stick/slip
+        coefficient is a hinge, flat wherever the model sticks, so a GA whose best sticks
+        where the rover slides sees no gradient towards the truth; a challenger on the line
+        below the sticking threshold predicts the slides and springs the trap
+        (docs/learner.md section 4). 0 disables.
+    line_ratio : the line challenger with the lowest smoothed error is the generation's new
+        dynamics member, in place of the uniformly random one, while its error is under this
+        fraction of the GA best's (0.8). Near a sticking threshold the error falls steeply
+        from one level of the ladder to the next, so the levels next to the truth are
+        better than the best without being ``conflict_ratio`` times better: injected, the GA
+        refines them where a trap would never spring.
     range_test : window fitness (default): report a coefficient from the steps that locate it
         from both sides only, where scaling it by ``range_factor`` up and down (from the
         linearisation point) each worsen the step's whitened squared prediction error by at
@@ -156,6 +171,8 @@ class LearnerConfig(eqx.Module):
     score_correlation: float = 0.7
     conflict_ratio: float = 0.25
     challengers: int = eqx.field(static=True, default=16)
+    line_challengers: int = eqx.field(static=True, default=15)
+    line_ratio: float = 0.8
     range_test: bool = eqx.field(static=True, default=True)
     range_factor: float = 2.0
     range_margin: float = 1.0
@@ -435,6 +452,26 @@ class Learner(eqx.Module):
         return self.model.lower + (self.model.upper - self.model.lower) * jnp.asarray(u**2)
 
     @property
+    def chain_count(self) -> int:
+        """Challengers in all: the fixed set and the lines through the GA's best."""
+        c = self.config
+        return c.challengers + self.model.lower.shape[0] * c.line_challengers
+
+    def challengers_around(self, best):
+        """``(chain_count, D)`` challengers of a step whose GA best is ``best``: the fixed
+        set, then per coefficient the line through ``best`` (see ``line_challengers``)."""
+        L, D = self.config.line_challengers, best.shape[0]
+        parts = [self.challenger_set] if self.config.challengers else []
+        if L:
+            lower, upper = self.model.lower, self.model.upper
+            # L levels, geometric over a factor 2^7 towards the lower bound
+            ratio = 2.0 ** (-7.0 / max(L - 1, 1))
+            levels = lower + (upper - lower) * ratio ** jnp.arange(L, dtype=best.dtype)[:, None]
+            for d in range(D):
+                parts.append(jnp.tile(best, (L, 1)).at[:, d].set(levels[:, d]))
+        return jnp.concatenate(parts).astype(best.dtype)
+
+    @property
     def history(self) -> int:
         c = self.config
         return max(c.window, c.inverse_window, c.dynamics_horizon) + 1
@@ -484,9 +521,9 @@ class Learner(eqx.Module):
             switches=jnp.zeros((), jnp.int32),
             steps=jnp.zeros((), jnp.int32),
             evidence_resets=jnp.zeros((), jnp.int32),
-            chain_velocities=jnp.zeros((self.config.challengers + 1, 3)),
-            chain_error=jnp.full((self.config.challengers + 1,), jnp.inf),
-            chain_history=jnp.zeros((self.config.challengers, H, 3)),
+            chain_velocities=jnp.zeros((self.chain_count + 1, 3)),
+            chain_error=jnp.full((self.chain_count + 1,), jnp.inf),
+            chain_history=jnp.zeros((self.chain_count, H, 3)),
             acting_gains=jnp.full(self.policy.lower.shape, jnp.nan),
             # inside the bounds (no transition is scored at the first step anyway)
             probe_center=centre,
@@ -634,8 +671,8 @@ class Learner(eqx.Module):
 
         probes = probes_around(theta_prev, step_size)
         n_probe = self.probe_count
-        use_chains = c.fitness != "paper" and c.challengers > 0
-        K1 = c.challengers + 1
+        use_chains = c.fitness != "paper" and self.chain_count > 0
+        K1 = self.chain_count + 1
         predict = jax.vmap(self.model.predict, (0, 0, 0, None))
         chain_valid = valid[-W - 2 : -2]
         # the chain starts from the estimated poses with the learner's model-based
@@ -774,7 +811,8 @@ class Learner(eqx.Module):
             if use_chains:
                 # the challengers and the GA's best, each one step from the estimated pose
                 # with its own carried velocities (docs/learner.md section 4)
-                chain_thetas = jnp.concatenate([self.challenger_set, theta_prev[None]])
+                challengers = self.challengers_around(theta_prev)
+                chain_thetas = jnp.concatenate([challengers, theta_prev[None]])
                 chain_starts_now = (
                     jnp.repeat(starts[-1][None], K1, 0)
                     .at[:, jnp.array([2, 3, 5])]
@@ -835,6 +873,14 @@ class Learner(eqx.Module):
                 & (chain_error[challenger] < c.conflict_ratio * chain_error[-1])
             )
             conflict = conflict | trapped
+            if c.line_challengers:  # the best line challenger, while it beats the GA's best
+                line_error = chain_error[c.challengers : -1]
+                liner = c.challengers + jnp.argmin(line_error)
+                nudged = (
+                    (state.steps >= 2 * warmup)
+                    & jnp.isfinite(chain_error[-1])
+                    & (chain_error[liner] < c.line_ratio * chain_error[-1])
+                )
             chain_velocities = chain_velocities.at[-1].set(
                 jnp.where(trapped, chain_velocities[challenger], chain_velocities[-1])
             )
@@ -1058,7 +1104,9 @@ class Learner(eqx.Module):
         injected_control = self.policy.from_matrix(K_inverse)[None]
         random_member = operators.uniform_member(key_r, self.model.lower, self.model.upper)
         if use_chains:
-            random_member = jnp.where(trapped, self.challenger_set[challenger], random_member)
+            if c.line_challengers:
+                random_member = jnp.where(nudged, challengers[liner], random_member)
+            random_member = jnp.where(trapped, challengers[challenger], random_member)
         injected_dyn = random_member[None]
         if c.inject_estimate:
             injected_dyn = jnp.concatenate([injected_dyn, estimates.value[None]], axis=0)

@@ -161,6 +161,42 @@ def test_a_model_propped_up_by_its_own_velocities_is_replaced(challengers):
         assert mu_w > 1.5
 
 
+class _Sticking(Learner):
+    """A learner whose whole dynamics population starts at ``THETA`` (no planted evidence)."""
+
+    THETA = (8.0, 1.0)
+
+    def init(self, key, observation):
+        state = super().init(key, observation)
+        members = jnp.broadcast_to(jnp.array(self.THETA), state.dynamics.members.shape)
+        return eqx.tree_at(lambda s: s.dynamics.members, state, members)
+
+
+@pytest.mark.parametrize("line_challengers", [15, 0])
+def test_a_model_that_sticks_where_the_rover_slides_is_led_down_the_line(line_challengers):
+    # 30 deg with mu_s = 0.6, about tan 30 deg: the lateral contacts sit at their Coulomb
+    # bound on most periods. Every mu_s above the sticking threshold predicts the same (a
+    # hinge, flat), so a population at mu_s = 8 sees no gradient towards 0.6 and stays.
+    # The challengers on the mu_s line through the GA's best include 0.625, whose chain
+    # predicts the poses better; injected, the GA refines it to the truth.
+    scenario = Scenario.paper().replace(slope=math.radians(30.0), mu_s=0.6, mu_w=1.0)
+    base = Learner.for_scenario(
+        scenario, dataclasses.replace(LearnerConfig(), line_challengers=line_challengers)
+    )
+    learner = _Sticking(**{f.name: getattr(base, f.name) for f in dataclasses.fields(base)})
+    trace = simulate(scenario, learner, jax.random.key(0), jnp.asarray(100.0), 250).trace
+    est = trace.controller.estimates
+    value = np.asarray(est.value[-1])
+    assert np.asarray(trace.slipping)[:, [1, 3]].any(axis=1).mean() > 0.5  # it does slide
+    assert value[1] == pytest.approx(1.0, rel=0.05)
+    if line_challengers:
+        assert value[0] == pytest.approx(0.6, rel=0.05)
+        assert bool(est.identifiable[-1, 0])
+        assert float(est.low[-1, 0]) <= 0.6 <= float(est.high[-1, 0])
+    else:
+        assert value[0] > 2.0
+
+
 def test_t_quantile_is_students():
     from scipy.stats import t
 
