@@ -33,7 +33,7 @@ TERRAINS = {
     "icy": dict(slope=20.0, mu_s=3.0, mu_w=0.6),
     "steep": dict(slope=40.0, mu_s=6.0, mu_w=1.5),
     "slick": dict(slope=15.0, mu_s=2.0, mu_w=0.4),
-    # lateral friction low enough that the rover slides sideways (not in the default set):
+    # lateral friction low enough that the rover slides sideways:
     # on 'sliding' only once the learned policy drives (never in the first 60 s), on 'skid'
     # and 'glaze' in about 3 of every 4 control periods from the start
     "sliding": dict(slope=20.0, mu_s=0.8, mu_w=1.0),
@@ -133,7 +133,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--laps", type=int, default=3)
-    parser.add_argument("--terrains", default="paper,icy,steep,slick")
+    parser.add_argument("--terrains", default=",".join(TERRAINS))
     parser.add_argument("--paper-mode", action="store_true", help="LearnerConfig.paper()")
     parser.add_argument("--set", default="{}", help="JSON of LearnerConfig overrides")
     args = parser.parse_args(argv)

@@ -148,10 +148,17 @@ def test_evidence_the_data_contradict_is_discarded(conflict_ratio):
 def test_a_model_propped_up_by_its_own_velocities_is_replaced(challengers):
     # The stored velocities are the GA's best's own predictions; with mu_s = 0.65, mu_w = 2
     # they make the wrong model fit the window, and the window conflict test alone does not
-    # get out (it fires, the velocities stay). Challengers carrying their own velocities do.
+    # get out (it fires, the velocities stay). Challengers carrying their own velocities do
+    # (the fixed ones and those on the lines through the best; the case without turns both off).
     scenario = Scenario.paper()
     mu_w, escapes = _run_planted(
-        _PlantedSlide, scenario, 1, 200, "velocity_reset", challengers=challengers
+        _PlantedSlide,
+        scenario,
+        1,
+        200,
+        "velocity_reset",
+        challengers=challengers,
+        line_challengers=15 if challengers else 0,
     )
     if challengers:
         assert escapes >= 1
@@ -218,9 +225,12 @@ def test_a_sticking_coefficient_is_not_claimed(range_test):
     # drive needs, and the one-sided curvature there made a narrow interval at that
     # threshold (0.97-1.11 against the true 2 here); the range test keeps those steps out of
     # what is reported, and mu_w, which the baseline's wheel-rate jumps locate, stays found.
+    # (Without the line challengers, which lead the GA down to mu_s near 2 on this drive and
+    # change the drive with it: this test is about the hinge's curvature alone.)
     scenario = Scenario.paper().replace(slope=math.radians(15.0), mu_s=2.0, mu_w=0.4)
     learner = Learner.for_scenario(
-        scenario, dataclasses.replace(LearnerConfig(), range_test=range_test)
+        scenario,
+        dataclasses.replace(LearnerConfig(), range_test=range_test, line_challengers=0),
     )
     key = jax.random.split(jax.random.key(0), 10)[9]
     trace = simulate(scenario, learner, key, jnp.asarray(100.0), 600).trace
