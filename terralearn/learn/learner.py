@@ -867,20 +867,12 @@ class Learner(eqx.Module):
                 [state.chain_history[:, 1:], chain_velocities[:-1, None]], axis=1
             )
             challenger = jnp.argmin(chain_error[:-1])
-            trapped = (
-                (state.steps >= 2 * warmup)
-                & jnp.isfinite(chain_error[-1])
-                & (chain_error[challenger] < c.conflict_ratio * chain_error[-1])
-            )
+            armed = (state.steps >= 2 * warmup) & jnp.isfinite(chain_error[-1])
+            trapped = armed & (chain_error[challenger] < c.conflict_ratio * chain_error[-1])
             conflict = conflict | trapped
             if c.line_challengers:  # the best line challenger, while it beats the GA's best
-                line_error = chain_error[c.challengers : -1]
-                liner = c.challengers + jnp.argmin(line_error)
-                nudged = (
-                    (state.steps >= 2 * warmup)
-                    & jnp.isfinite(chain_error[-1])
-                    & (chain_error[liner] < c.line_ratio * chain_error[-1])
-                )
+                liner = c.challengers + jnp.argmin(chain_error[c.challengers : -1])
+                nudged = armed & (chain_error[liner] < c.line_ratio * chain_error[-1])
             chain_velocities = chain_velocities.at[-1].set(
                 jnp.where(trapped, chain_velocities[challenger], chain_velocities[-1])
             )
