@@ -106,8 +106,9 @@ class LearnerConfig(eqx.Module):
         20 down to 0.16 in steps of 2^0.5), the other coefficients the best's. A stick/slip
         coefficient is a hinge, flat wherever the model sticks, so a GA whose best sticks
         where the rover slides sees no gradient towards the truth; a challenger on the line
-        below the sticking threshold predicts the slides and springs the trap
-        (docs/learner.md section 4). 0 disables.
+        below the sticking threshold predicts the slides and springs the trap or, better but
+        not four times better, is injected (``line_ratio``; docs/learner.md section 4).
+        0 disables.
     line_ratio : the line challenger with the lowest smoothed error is the generation's new
         dynamics member, in place of the uniformly random one, while its error is under this
         fraction of the GA best's (0.8). Near a sticking threshold the error falls steeply
