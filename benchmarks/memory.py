@@ -5,9 +5,7 @@ Fixed-size histories mean it should not grow with run length."""
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from terralearn import Scenario
@@ -29,12 +27,12 @@ def run(seconds=3600.0, samples=12) -> list[tuple[float, float]]:
     steps = int(round(seconds / float(scenario.dt)))
     zs = measurements(scenario, steps)
     online = OnlineLearner(learner=Learner.for_scenario(scenario), scenario=scenario)
-    step = eqx.filter_jit(online.step)
+    step = online.compiled_step()  # what a rover calls (as in the latency benchmark)
     state = online.init(jax.random.key(0), zs[0])
     every = steps // samples
     trace = []
     for k in range(steps):
-        state, action, _ = step(state, zs[k], jnp.asarray(k * float(scenario.dt)))
+        state, action, _ = step(state, zs[k], np.float32(k * float(scenario.dt)))
         if k % every == every - 1 or k == 1:
             jax.block_until_ready(action)
             trace.append((k * float(scenario.dt), rss_mib()))

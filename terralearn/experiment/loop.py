@@ -193,6 +193,8 @@ def closed_loop(
 
     # Record the first step at which the lap target is reached, then stop: a while loop
     # writing into preallocated buffers (under vmap it runs until every rover is done).
+    # ``body`` is jitted so that the shape evaluation's trace is reused by the loop below.
+    body = jax.jit(body)
     template = jax.eval_shape(body, carry0, (jnp.zeros(()), noise_keys[0]))[1]
     buffers = jax.tree.map(lambda x: jnp.zeros((steps,) + x.shape, x.dtype), template)
 

@@ -219,11 +219,11 @@ def test_t_quantile_is_students():
 
 @pytest.mark.parametrize("range_test", [True, False])
 def test_a_sticking_coefficient_is_not_claimed(range_test):
-    # Slick terrain (15 deg, mu_s = 2, mu_w = 0.4), seed 9 of benchmarks.learner_eval: the
+    # Slick terrain (15 deg, mu_s = 2, mu_w = 0.4), seed 7 of benchmarks.learner_eval: the
     # rover's lateral contacts slip on a few control periods in 120 s, so the drive bounds
     # mu_s from below and little more. The model slides sideways wherever its mu_s is below what the
     # drive needs, and the one-sided curvature there made a narrow interval at that
-    # threshold (0.97-1.11 against the true 2 here); the range test keeps those steps out of
+    # threshold (0.51-1.24 against the true 2 here); the range test keeps those steps out of
     # what is reported, and mu_w, which the baseline's wheel-rate jumps locate, stays found.
     # (Without the line challengers, which lead the GA down to mu_s near 2 on this drive and
     # change the drive with it: this test is about the hinge's curvature alone.)
@@ -232,7 +232,7 @@ def test_a_sticking_coefficient_is_not_claimed(range_test):
         scenario,
         dataclasses.replace(LearnerConfig(), range_test=range_test, line_challengers=0),
     )
-    key = jax.random.split(jax.random.key(0), 10)[9]
+    key = jax.random.split(jax.random.key(0), 10)[7]
     trace = simulate(scenario, learner, key, jnp.asarray(100.0), 600).trace
     est = trace.controller.estimates
     low, high = np.asarray(est.low[-1]), np.asarray(est.high[-1])
