@@ -26,7 +26,7 @@ from terralearn import Scenario
 from terralearn.experiment import default_steps, simulate
 from terralearn.experiment.convergence import control_convergence_time
 from terralearn.experiment.run import baseline_controller
-from terralearn.learn import Learner, LearnerConfig
+from terralearn.learn import Learner, LearnerConfig, SlopeFramePolicy, gain_weights_for
 
 TERRAINS = {
     "paper": dict(slope=30.0, mu_s=5.0, mu_w=1.0),
@@ -42,12 +42,12 @@ TERRAINS = {
 }
 
 
-def evaluate(name, terrain, seeds, laps, config):
+def evaluate(name, terrain, seeds, laps, config, policy=None):
     scenario = Scenario.paper().replace(
         slope=math.radians(terrain["slope"]), mu_s=terrain["mu_s"], mu_w=terrain["mu_w"]
     )
     truth = np.array([terrain["mu_s"], terrain["mu_w"]])
-    learner = Learner.for_scenario(scenario, config)
+    learner = Learner.for_scenario(scenario, config, policy=policy)
     steps = default_steps(scenario, laps)
     keys = jax.random.split(jax.random.key(0), seeds)
     laps_arr = jnp.asarray(float(laps))
@@ -136,17 +136,30 @@ def main(argv=None):
     parser.add_argument("--terrains", default=",".join(TERRAINS))
     parser.add_argument("--paper-mode", action="store_true", help="LearnerConfig.paper()")
     parser.add_argument("--set", default="{}", help="JSON of LearnerConfig overrides")
+    parser.add_argument(
+        "--policy", default="paper", choices=["paper", "slope-frame"], help="policy form"
+    )
     args = parser.parse_args(argv)
     config = LearnerConfig.paper() if args.paper_mode else LearnerConfig()
     overrides = {
         k: jnp.asarray(v, float) if isinstance(v, list) else v
         for k, v in json.loads(args.set).items()
     }
+    policy = None
+    if args.policy == "slope-frame":
+        policy = SlopeFramePolicy()
+        # Table 2's two penalised gains, on the same entries of the wider K
+        penalised = {("phi", "dV"): 1e-7, ("omega_w", "delta"): 1e-7}
+        overrides.setdefault("gain_weights", gain_weights_for(policy, penalised))
     config = dataclasses.replace(config, **overrides)
     names = args.terrains.split(",")
-    table = {name: evaluate(name, TERRAINS[name], args.seeds, args.laps, config) for name in names}
+    table = {
+        name: evaluate(name, TERRAINS[name], args.seeds, args.laps, config, policy)
+        for name in names
+    }
     keys = list(next(iter(table.values())))
-    print(f"{args.seeds} seeds, {args.laps} laps, {'paper mode' if args.paper_mode else 'default'}")
+    mode = "paper mode" if args.paper_mode else "default"
+    print(f"{args.seeds} seeds, {args.laps} laps, {mode}, policy {args.policy}")
     print("| | " + " | ".join(f"{n} {TERRAINS[n]}" for n in names) + " |")
     print("|---" * (len(names) + 1) + "|")
     for k in keys:

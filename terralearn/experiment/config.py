@@ -102,7 +102,10 @@ _AT_MOST_ONE = {
 }
 #: keys that must be strictly above 1 (a factor)
 _ABOVE_ONE = {"learner.range_factor"}
-_CHOICES = {"learner.fitness": ("window", "paper")}
+_CHOICES = {
+    "learner.fitness": ("window", "paper"),
+    "learner.fallback_rule": ("threshold", "compare"),
+}
 _SIGNED = {
     "run.train_seed",
     "network.burn_in",

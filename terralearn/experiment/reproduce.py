@@ -145,6 +145,9 @@ def _trace_table(controller: str, seed: int, result, step_times, learner=None) -
         for r in range(gains.shape[1]):
             for c in range(gains.shape[2]):
                 column[f"K_{r}{c}"] = gains[:, r, c]
+        # who the compare rule of docs/learner.md section 6 favoured, and why
+        column["tracking_learned_pred"] = np.asarray(trace.controller.learned_tracking[:n])
+        column["tracking_baseline_pred"] = np.asarray(trace.controller.baseline_tracking[:n])
     return pa.table(column)
 
 

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from ..control import observe
+from ..control import baseline_policy, observe
 from ..sensing import wrap_angle
 from ..tracks import Track, nearest, point_at
 
@@ -75,18 +75,27 @@ def control_fitness(
     horizon: int,
     weights,
     gain_weights,
+    baseline=None,
+    use_baseline=False,
 ):
     """Eqs. 5-7: roll the learned model ``horizon`` (``n``) steps from ``start`` under the
     candidate policy (closed loop: the observation is recomputed at every predicted
     state) and compare with the reference waypoint and speed at ``k + n``:
     ``C = w_r . |r_{k+n} - s'_{k+n}|^2 + w_K . theta_K^2``, with ``r = [x_r, y_r, V_d]``
     against ``[x', y', V' . b1]``. ``start`` may be ``(S, 6)``: the tracking term is then
-    the mean over those start states (the extension of ``docs/learner.md``)."""
+    the mean over those start states (the extension of ``docs/learner.md``).
+
+    With ``baseline`` (:class:`~terralearn.control.BaselineParams`) and ``use_baseline``
+    true (it may be traced, so one vmapped call scores the candidates and the baseline
+    side by side), the baseline's Eq. 11 acts in the rollout instead of the policy."""
     cg_to_rear = context.vehicle.cg_to_rear
 
     def body(state, _):
         obs = observe(track, state, desired_speed, look_ahead, context.slope, cg_to_rear)
-        action = context.vehicle.clip_action(policy.action(theta_policy, obs))
+        action = policy.action(theta_policy, obs)
+        if baseline is not None:
+            action = jnp.where(use_baseline, baseline_policy(baseline, obs), action)
+        action = context.vehicle.clip_action(action)
         return model.predict(theta_model, state, action, context), None
 
     def tracking(start):

@@ -66,13 +66,20 @@ class LearnerConfig(eqx.Module):
         population (an extension; ``C_n`` becomes 2).
     state_weights : ``w_s`` (Table 2), on ``[x, y, vx, vy, psi, omega]``.
     tracking_weights : ``w_r`` (Table 2, first three entries), on ``[x, y, V . b1]``.
-    gain_weights : ``w_K`` (Table 2, first six of its seven entries).
+    gain_weights : ``w_K`` (Table 2, first six of its seven entries), one per gain of the
+        policy.
     smoothing_time : time constant of the smoothed errors [s].
     switch_prediction_error, switch_tracking_error : the learned policy takes over when
         both smoothed errors are below these [m].
     fallback_prediction_error, fallback_distance : the baseline takes back control when
         the smoothed prediction error or the current estimated distance to the track
         exceed these [m].
+    fallback_rule : ``"compare"`` (default, ``docs/learner.md`` section 6): the model also
+        rolls the baseline over the control horizon from the same state; the distance
+        threshold hands control to the baseline only when the baseline is predicted to track
+        better, and after the first switch the learned policy takes back control whenever it
+        is predicted to track better than the baseline (the prediction-error conditions
+        unchanged). ``"threshold"``: the two thresholds alone (:meth:`paper`).
     min_learning_time : no switch before this much driving [s] (60: the baseline's wheel-rate
         jumps excite the friction that the smoother learned policy no longer does).
     identifiable_rel_width : a coefficient is identifiable when its 95% interval's
@@ -164,6 +171,7 @@ class LearnerConfig(eqx.Module):
     switch_tracking_error: float = 0.05
     fallback_prediction_error: float = 1e-2
     fallback_distance: float = 0.15
+    fallback_rule: str = eqx.field(static=True, default="compare")
     min_learning_time: float = 60.0
     identifiable_rel_width: float = 0.05
     evidence_forgetting: float = 0.995
@@ -194,6 +202,7 @@ class LearnerConfig(eqx.Module):
             control_horizon=2,
             control_starts=1,
             inject_estimate=False,
+            fallback_rule="threshold",
             # reports from every step, as before the range test (docs/learner.md section 4)
             range_test=False,
         )
@@ -261,6 +270,10 @@ class LearnerInfo(eqx.Module):
     acting_gains: Float[Array, " G"]  # the gains the learned policy acts with
     prediction_error: Float[Array, ""]
     tracking_error: Float[Array, ""]
+    # this step's model-predicted tracking errors [m] of the GA's best gains and of the
+    # baseline (NaN unless fallback_rule is "compare"), which the compare rule weighs
+    learned_tracking: Float[Array, ""]
+    baseline_tracking: Float[Array, ""]
     dynamics_fitness: Float[Array, ""]
     control_fitness: Float[Array, ""]
     evidence_reset: Bool[Array, ""]  # this step's window contradicted the evidence
@@ -399,6 +412,16 @@ class Learner(eqx.Module):
         config = config or LearnerConfig()
         model = model or FrictionModel()
         policy = policy or GainPolicy()
+        if config.fallback_rule not in ("threshold", "compare"):
+            raise ValueError(
+                f"fallback_rule: {config.fallback_rule!r} is not 'threshold' or 'compare'"
+            )
+        gains = policy.lower.shape[0]
+        if config.gain_weights.shape != (gains,):
+            raise ValueError(
+                f"gain_weights: {config.gain_weights.shape[0]} entries for a policy of {gains}"
+                " gains (policies.gain_weights_for builds them)"
+            )
         context = ModelContext(
             vehicle=scenario.vehicle,
             gravity=scenario.gravity,
@@ -1029,7 +1052,9 @@ class Learner(eqx.Module):
         recent = recent.at[-1].set(learner_state_vec)
         recent = jnp.where(valid[-S:, None], recent, learner_state_vec)
 
-        def control_fitness(theta_k):
+        compare = c.fallback_rule == "compare"
+
+        def control_fitness(theta_k, use_baseline=False):
             return fit.control_fitness(
                 self.model,
                 self.control_context,
@@ -1043,11 +1068,21 @@ class Learner(eqx.Module):
                 c.control_horizon,
                 c.tracking_weights,
                 c.gain_weights,
+                self.baseline if compare else None,
+                use_baseline,
             )
 
-        ctrl_state = self.control_population.tell(
-            state.control, jax.vmap(control_fitness)(state.control.members)
-        )
+        if compare:
+            # the baseline rides along as one more row of the candidates' rollouts
+            members = state.control.members
+            rows = jnp.concatenate([members, jnp.zeros_like(members[:1])])
+            flags = jnp.arange(rows.shape[0]) == members.shape[0]
+            scores = jax.vmap(control_fitness)(rows, flags)
+            candidate_scores, baseline_tracking = scores[:-1], jnp.sqrt(scores[-1])
+        else:
+            candidate_scores = jax.vmap(control_fitness)(state.control.members)
+            baseline_tracking = jnp.asarray(jnp.nan)
+        ctrl_state = self.control_population.tell(state.control, candidate_scores)
         theta_k = ctrl_state.best
         # the acting gains follow the GA's best through a first-order filter (time constant
         # gain_smoothing_time; 0: the best acts directly, the paper's)
@@ -1068,9 +1103,17 @@ class Learner(eqx.Module):
         # 4. who acts
         ready = (time >= c.min_learning_time) & (prediction_error < c.switch_prediction_error)
         ready &= tracking_error < c.switch_tracking_error
-        fallback = (prediction_error > c.fallback_prediction_error) | (
-            jnp.abs(observation.distance) > c.fallback_distance
-        )
+        off_track = jnp.abs(observation.distance) > c.fallback_distance
+        if compare:
+            learned_better = tracking_now < baseline_tracking
+            off_track &= ~learned_better
+            resume = (
+                ~jnp.isnan(state.first_switch_time)
+                & (prediction_error < c.switch_prediction_error)
+                & learned_better
+            )
+            ready |= resume
+        fallback = (prediction_error > c.fallback_prediction_error) | off_track
         active = jnp.where(state.learned_active, ~fallback, ready & ~fallback)
         learned_action = self.policy.action(acting_gains, obs_learner)
         baseline_action = baseline_policy(self.baseline, observation)
@@ -1164,6 +1207,8 @@ class Learner(eqx.Module):
             acting_gains=acting_gains,
             prediction_error=prediction_error,
             tracking_error=tracking_error,
+            learned_tracking=tracking_now,
+            baseline_tracking=baseline_tracking,
             dynamics_fitness=dyn_state.best_fitness,
             control_fitness=ctrl_state.best_fitness,
             evidence_reset=conflict,

@@ -4,12 +4,18 @@ A policy form is data: an ``equinox.Module`` with ``features(observation) -> x``
 ``action(theta, observation) -> a``, bounds, and row/column names for printing. The
 default :class:`GainPolicy` is the paper's ``a = K [alpha, dV, delta]`` with the six
 gains of ``theta_K`` reshaped row-major into ``K`` (2 x 3, Eq. 15).
+:class:`SlopeFramePolicy` is terralearn's extension: the slope seen in the body frame as two
+more features, so that the gains can compensate a downhill pull that changes with heading.
+
+A policy with ``G`` gains needs ``LearnerConfig.gain_weights`` of ``G`` entries (``w_K``);
+:func:`gain_weights_for` builds them from the names of the penalised entries.
 """
 
 from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from ..control import Observation
@@ -54,3 +60,58 @@ class GainPolicy(eqx.Module):
         for name, row in zip(self.rows, K, strict=True):
             lines.append(f"  {name:<16}" + "".join(f"{v:>{width}.4g}" for v in row))
         return "\n".join(lines)
+
+
+class SlopeFramePolicy(GainPolicy):
+    """``a = K x`` with ``x = [alpha, dV, delta, sin(delta) sin(psi), sin(delta) cos(psi)]``
+    and ``K = reshape(theta_K, (2, 5))`` (terralearn's extension, ``docs/learner.md``
+    section 5).
+
+    The last two features are the slope's grade along the body axes: gravity pulls the
+    rover back along ``b1`` by ``m g sin(delta) sin(psi)`` and sideways along ``b2`` by ``m g
+    sin(delta) cos(psi)`` (plane frame: ``y`` up the slope, ``psi`` from ``x``;
+    ``docs/model.md``). The paper's features hold only the constant ``delta``, so its ``K``
+    can add a constant wheel rate or steering angle but no feed-forward that follows the
+    heading; this one can (for example ``phi = K_15 sin(delta) cos(psi)`` steering into a
+    sideways slide). ``delta`` stays, as the bias of both rows.
+    """
+
+    lower: Float[Array, "10"] = eqx.field(default_factory=lambda: jnp.full((10,), -20.0))
+    upper: Float[Array, "10"] = eqx.field(default_factory=lambda: jnp.full((10,), 20.0))
+    columns: tuple[str, ...] = eqx.field(
+        static=True,
+        default=(
+            "alpha [rad]",
+            "dV [m/s]",
+            "delta [rad]",
+            "sin(delta) sin(psi) [-]",
+            "sin(delta) cos(psi) [-]",
+        ),
+    )
+
+    def features(self, observation: Observation) -> Float[Array, "5"]:
+        psi = observation.state[4]
+        grade = jnp.sin(observation.slope)
+        return jnp.stack(
+            [
+                observation.alpha,
+                observation.speed_error,
+                observation.slope,
+                grade * jnp.sin(psi),
+                grade * jnp.cos(psi),
+            ]
+        )
+
+
+def gain_weights_for(policy: GainPolicy, weights: dict[tuple[str, str], float]):
+    """``w_K`` for ``policy``: ``weights`` maps ``(row, column)`` names (their text before the
+    unit) to a penalty; every other gain gets none. ``gain_weights_for(GainPolicy(),
+    {("phi", "dV"): 1e-7, ("omega_w", "delta"): 1e-7})`` is Table 2's ``w_K``."""
+    rows = [r.split(" [")[0] for r in policy.rows]
+    columns = [c.split(" [")[0] for c in policy.columns]
+    w = np.zeros((len(rows), len(columns)))
+    for (row, column), value in weights.items():
+        if row not in rows or column not in columns:
+            raise ValueError(f"gain_weights: no gain ({row!r}, {column!r}) in this policy")
+        w[rows.index(row), columns.index(column)] = value
+    return jnp.asarray(w.reshape(-1), jnp.float32)

@@ -241,3 +241,100 @@ def test_paper_mode_evidence_identifies_mu_w_through_the_pipelined_probes():
     # the carried probes are centred on the GA's best of the previous generation
     best = np.asarray(result.trace.controller.model_best)
     np.testing.assert_array_equal(np.asarray(result.controller_state.probe_center), best[-2])
+
+
+def test_a_user_policy_form_plugs_in_and_its_features_are_the_slope_in_the_body_frame():
+    from terralearn.control import observe
+    from terralearn.learn import GainPolicy, SlopeFramePolicy, gain_weights_for
+
+    scenario = Scenario.paper()
+    policy = SlopeFramePolicy()
+    # gravity's in-plane pull (0, -g sin delta) projected on b1 and b2 of a heading psi
+    state = jnp.array([0.3, -0.2, 0.1, 0.0, 2.0, 0.0])
+    obs = observe(scenario.track, state, 0.5, 0.3, scenario.terrain.slope, 0.1)
+    x = np.asarray(policy.features(obs))
+    g_plane = np.array([0.0, -math.sin(float(scenario.terrain.slope))])
+    b1, b2 = np.array([math.cos(2.0), math.sin(2.0)]), np.array([-math.sin(2.0), math.cos(2.0)])
+    assert x[3] == pytest.approx(-(g_plane @ b1), abs=1e-6)  # uphill grade along b1
+    assert x[4] == pytest.approx(-(g_plane @ b2), abs=1e-6)  # grade across, towards -b2
+    np.testing.assert_allclose(x[:3], np.asarray(GainPolicy().features(obs)))
+
+    # Table 2's w_K is the paper policy's default; the wider K needs its own
+    table2 = {("phi", "dV"): 1e-7, ("omega_w", "delta"): 1e-7}
+    np.testing.assert_array_equal(
+        np.asarray(gain_weights_for(GainPolicy(), table2)), np.asarray(LearnerConfig().gain_weights)
+    )
+    with pytest.raises(ValueError, match="gain_weights"):
+        Learner.for_scenario(scenario, policy=policy)
+    with pytest.raises(ValueError, match="gain_weights"):
+        gain_weights_for(policy, {("phi", "slope"): 1.0})
+
+    config = dataclasses.replace(LearnerConfig(), gain_weights=gain_weights_for(policy, table2))
+    learner = Learner.for_scenario(scenario, config, policy=policy)
+    result = simulate(scenario, learner, jax.random.key(4), jnp.asarray(100.0), 60)
+    gains = np.asarray(result.trace.controller.gains)
+    assert gains.shape == (60, 10) and np.all(np.isfinite(gains))
+    assert np.all(np.abs(gains) <= 20.0 + 1e-5)
+    assert "sin(delta) cos(psi) [-]" in learner.model_equations(result.controller_state)
+
+
+def test_the_baseline_row_of_the_control_rollouts_drives_the_model_with_eq_11():
+    from terralearn.control import baseline_policy, observe
+    from terralearn.learn import fitness as fit
+    from terralearn.tracks import nearest, point_at
+
+    scenario = Scenario.paper()
+    learner = Learner.for_scenario(scenario)
+    c, ctx, track = learner.config, learner.control_context, learner.track
+    theta = jnp.array([5.0, 1.0])
+    p = point_at(track, 1.0)[0]
+    start = jnp.array([p[0] + 0.05, p[1] - 0.04, 0.3, 0.1, 0.5, 0.2])
+    args = (learner.model, ctx, learner.policy, theta, jnp.zeros(6), start, track)
+    args += (learner.desired_speed, learner.look_ahead, c.control_horizon)
+    got = fit.control_fitness(*args, c.tracking_weights, c.gain_weights, learner.baseline, True)
+    # the same rollout by hand, one Python step at a time
+    state, dt = start, float(ctx.dt)
+    for _ in range(c.control_horizon):
+        obs = observe(
+            track,
+            state,
+            learner.desired_speed,
+            learner.look_ahead,
+            ctx.slope,
+            ctx.vehicle.cg_to_rear,
+        )
+        action = ctx.vehicle.clip_action(baseline_policy(learner.baseline, obs))
+        state = learner.model.predict(theta, state, action, ctx)
+    arc = (
+        float(nearest(track, start[:2]).arc) + float(learner.desired_speed) * c.control_horizon * dt
+    )
+    reference = np.asarray(point_at(track, arc)[0])
+    psi = float(state[4])
+    speed = float(state[2]) * math.cos(psi) + float(state[3]) * math.sin(psi)
+    errors = np.array([reference[0] - float(state[0]), reference[1] - float(state[1]), 0.0])
+    errors[2] = float(learner.desired_speed) - speed
+    expected = float(np.sum(np.asarray(c.tracking_weights) * errors**2))
+    assert float(got) == pytest.approx(expected, rel=1e-4)
+    # and it is not the zero-gain policy's rollout
+    zero = fit.control_fitness(*args, c.tracking_weights, c.gain_weights)
+    assert float(zero) != pytest.approx(expected, rel=1e-2)
+
+
+def test_compare_rule_switches_only_as_documented(icy_run):
+    # docs/learner.md section 6, checked step by step on the trace
+    _, learner, result = icy_run
+    c, info = learner.config, result.trace.controller
+    acted = np.asarray(result.trace.acted)
+    time = np.asarray(result.trace.time)
+    pred, smooth = np.asarray(info.prediction_error), np.asarray(info.tracking_error)
+    own, base = np.asarray(info.learned_tracking), np.asarray(info.baseline_tracking)
+    assert np.all(np.isfinite(base[time > 1.0]))
+    on = np.flatnonzero((acted[1:] == 1) & (acted[:-1] == 0)) + 1
+    assert len(on) >= 1
+    for k in on:
+        assert time[k] >= c.min_learning_time and pred[k] < c.switch_prediction_error
+        first = k == on[0]
+        assert smooth[k] < c.switch_tracking_error or (not first and own[k] < base[k])
+    off = np.flatnonzero((acted[1:] == 0) & (acted[:-1] == 1)) + 1
+    for k in off:
+        assert pred[k] > c.fallback_prediction_error or base[k] <= own[k]
