@@ -8,10 +8,11 @@ One learner step per control period:
 3. update the learner's model-based velocities and the accumulated information about
    every coefficient (intervals, identifiability);
 4. evaluate the control population by rolling the learned model ``n`` steps ahead
-   under each candidate's policy (Eq. 7) and rank it;
+   under each candidate's policy (Eq. 7), and the baseline beside them, and rank it;
 5. decide who acts: the learned policy once the smoothed prediction and tracking errors
-   are below their thresholds, the baseline before that and whenever they exceed the
-   fallback thresholds;
+   are below their thresholds, the baseline before that and whenever the model stops
+   predicting, or the rover is off the track and the baseline is predicted to track
+   better (``fallback_rule``);
 6. breed the next generation of both populations (``Population.ask``), injecting a
    uniform random dynamics member and the least-squares inverse-model policy.
 
@@ -122,6 +123,11 @@ class LearnerConfig(eqx.Module):
         from one level of the ladder to the next, so the levels next to the truth are
         better than the best without being ``conflict_ratio`` times better: injected, the GA
         refines them where a trap would never spring.
+    neighbour_challengers : window fitness only: 2 (3^D - 1) more challengers, the GA
+        best's joint neighbours at factors ``2^(+-1/2)`` and ``2^(+-1/8)`` (and 1) from the
+        lower bound in every coefficient, the same candidates for the nudge as the lines': a
+        pattern search across valleys that couple the coefficients, where a line through the
+        best finds nothing better (docs/learner.md section 4). False disables.
     range_test : window fitness (default): report a coefficient from the steps that locate it
         from both sides only, where scaling it by ``range_factor`` up and down (from the
         linearisation point) each worsen the step's whitened squared prediction error by at
@@ -182,6 +188,7 @@ class LearnerConfig(eqx.Module):
     challengers: int = eqx.field(static=True, default=16)
     line_challengers: int = eqx.field(static=True, default=15)
     line_ratio: float = 0.8
+    neighbour_challengers: bool = eqx.field(static=True, default=True)
     range_test: bool = eqx.field(static=True, default=True)
     range_factor: float = 2.0
     range_margin: float = 1.0
@@ -479,7 +486,9 @@ class Learner(eqx.Module):
     def chain_count(self) -> int:
         """Challengers in all: the fixed set and the lines through the GA's best."""
         c = self.config
-        return c.challengers + self.model.lower.shape[0] * c.line_challengers
+        D = self.model.lower.shape[0]
+        neighbours = 2 * (3**D - 1) if c.neighbour_challengers else 0
+        return c.challengers + D * c.line_challengers + neighbours
 
     def challengers_around(self, best):
         """``(chain_count, D)`` challengers of a step whose GA best is ``best``: the fixed
@@ -493,6 +502,16 @@ class Learner(eqx.Module):
             levels = lower + (upper - lower) * ratio ** jnp.arange(L, dtype=best.dtype)[:, None]
             for d in range(D):
                 parts.append(jnp.tile(best, (L, 1)).at[:, d].set(levels[:, d]))
+        if self.config.neighbour_challengers:
+            # the 3^D - 1 neighbours of best at factors 2^(-1/2), 1, 2^(1/2) from the lower
+            # bound in every coefficient jointly: a pattern search across coupled valleys
+            lower, upper = self.model.lower, self.model.upper
+            grid = np.stack(np.meshgrid(*[np.array([-1.0, 0.0, 1.0])] * D, indexing="ij"))
+            steps = grid.reshape(D, -1).T
+            steps = steps[np.any(steps != 0, axis=1)]
+            for scale in (0.5, 0.125):
+                factor = jnp.asarray(2.0 ** (scale * steps), best.dtype)
+                parts.append(jnp.clip(lower + (best - lower) * factor, lower, upper))
         return jnp.concatenate(parts).astype(best.dtype)
 
     @property

@@ -338,3 +338,26 @@ def test_compare_rule_switches_only_as_documented(icy_run):
     off = np.flatnonzero((acted[1:] == 0) & (acted[:-1] == 1)) + 1
     for k in off:
         assert pred[k] > c.fallback_prediction_error or base[k] <= own[k]
+
+
+def test_neighbour_challengers_are_the_joint_pattern_around_the_best():
+    scenario = Scenario.paper()
+    learner = Learner.for_scenario(scenario)  # the default has them
+    config = dataclasses.replace(LearnerConfig(), neighbour_challengers=False)
+    plain = Learner.for_scenario(scenario, config)
+    best = jnp.array([0.5, 8.0])
+    rows = np.asarray(learner.challengers_around(best))
+    assert rows.shape == (learner.chain_count, 2) and learner.chain_count == plain.chain_count + 16
+    np.testing.assert_array_equal(rows[: plain.chain_count], plain.challengers_around(best))
+    extra = rows[plain.chain_count :]
+    # both scales, every joint step but the centre: ratios 2^(+-1/2) and 2^(+-1/8), or 1
+    ratios = np.log2(extra / np.asarray(best))
+    for scale, part in ((0.5, ratios[:8]), (0.125, ratios[8:])):
+        steps = np.round(part / scale)
+        np.testing.assert_allclose(part, steps * scale, atol=1e-5)
+        assert {tuple(s) for s in steps} == {
+            (i, j) for i in (-1.0, 0.0, 1.0) for j in (-1.0, 0.0, 1.0) if (i, j) != (0.0, 0.0)
+        }
+    # clipped to the bounds near the upper one
+    top = np.asarray(learner.challengers_around(jnp.array([19.0, 19.0])))
+    assert top.max() <= 20.0
