@@ -217,7 +217,13 @@ def main(argv=None):
         ("memory", True),
     ):
         print(f"benchmarks: {name} ...", file=sys.stderr, flush=True)
-        results[name], walls[name] = _part(name, one_core, env)
+        part_env = env
+        if name == "throughput":  # one host device per core: the batch can be sharded
+            cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+            flags = env.get("XLA_FLAGS", "")
+            flag = f"--xla_force_host_platform_device_count={cores}"
+            part_env = dict(env, XLA_FLAGS=f"{flags} {flag}".strip())
+        results[name], walls[name] = _part(name, one_core, part_env)
     out = Path(args.out)
     plots = _plots(results["latency"], results["throughput"], out.parent)
     text = "\n".join(_report(results, walls, plots, _machine())) + "\n"

@@ -8,7 +8,10 @@ at the desired speed (the learner's runs take about that long), so
 
     experiments per second = B / (wall per step x 2,423).
 
-Measured on the cores this process may use.
+Measured on the cores this process may use. ``python -m benchmarks`` starts this part with
+``--xla_force_host_platform_device_count`` set to that number of cores, so that the CPU shows as
+that many devices; the rows named ``... sharded`` then split the batch over them (XLA runs
+the loop of one device's shard on one thread, so this is how the batch uses both cores).
 """
 
 from __future__ import annotations
@@ -42,16 +45,39 @@ CONFIGS = {
     "default": (LearnerConfig, (1, 64, 1024)),
     "paper": (LearnerConfig.paper, (1, 64, 1024)),
 }
+#: configurations also run with the batch sharded over the host devices, at these sizes
+SHARDED = {"paper": (1024,)}
+
+
+def _sharded_keys(keys):
+    """``keys`` split over every device along the batch axis."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    mesh = Mesh(jax.devices(), ("rovers",))
+    data = jax.device_put(
+        jax.random.key_data(keys), NamedSharding(mesh, PartitionSpec("rovers", None))
+    )
+    return jax.random.wrap_key_data(data)
 
 
 def run(configs=CONFIGS, steps=10) -> list[dict]:
     scenario = Scenario.paper()
     per_experiment = ten_lap_steps(scenario)
     rows = []
-    for name, (make_config, batches) in configs.items():
+    devices = len(jax.devices())
+    runs = [(name, make, batches, False) for name, (make, batches) in configs.items()]
+    if devices > 1:
+        runs += [
+            (name, configs[name][0], batches, True)
+            for name, batches in SHARDED.items()
+            if name in configs
+        ]
+    for name, make_config, batches, sharded in runs:
         learner = Learner.for_scenario(scenario, make_config())
         for batch in batches:
             keys = jax.random.split(jax.random.key(0), batch)
+            if sharded:
+                keys = _sharded_keys(keys)
 
             start = time.perf_counter()
             compiled = _batch(scenario, learner, steps).lower(keys).compile()
@@ -64,7 +90,7 @@ def run(configs=CONFIGS, steps=10) -> list[dict]:
             wall = min(walls)
             rows.append(
                 {
-                    "config": name,
+                    "config": f"{name}, sharded over {devices} devices" if sharded else name,
                     "batch": batch,
                     "steps": steps,
                     "compile_s": compile_s,
