@@ -503,8 +503,9 @@ class Learner(eqx.Module):
             for d in range(D):
                 parts.append(jnp.tile(best, (L, 1)).at[:, d].set(levels[:, d]))
         if self.config.neighbour_challengers:
-            # the 3^D - 1 neighbours of best at factors 2^(-1/2), 1, 2^(1/2) from the lower
-            # bound in every coefficient jointly: a pattern search across coupled valleys
+            # the 3^D - 1 joint neighbours of best, every coefficient scaled from its lower
+            # bound by 2^-s, 1 or 2^s, at a coarse (s = 1/2) and a fine (s = 1/8) scale: a
+            # pattern search across coupled valleys (3^D grows fast: meant for few coefficients)
             lower, upper = self.model.lower, self.model.upper
             grid = np.stack(np.meshgrid(*[np.array([-1.0, 0.0, 1.0])] * D, indexing="ij"))
             steps = grid.reshape(D, -1).T

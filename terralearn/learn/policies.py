@@ -68,8 +68,8 @@ class SlopeFramePolicy(GainPolicy):
     section 5).
 
     The last two features are the slope's grade along the body axes: gravity pulls the
-    rover back along ``b1`` by ``m g sin(delta) sin(psi)`` and sideways along ``b2`` by ``m g
-    sin(delta) cos(psi)`` (plane frame: ``y`` up the slope, ``psi`` from ``x``;
+    rover back along ``b1`` by ``m g sin(delta) sin(psi)`` and sideways, along ``-b2``, by
+    ``m g sin(delta) cos(psi)`` (plane frame: ``y`` up the slope, ``psi`` from ``x``;
     ``docs/model.md``). The paper's features hold only the constant ``delta``, so its ``K``
     can add a constant wheel rate or steering angle but no feed-forward that follows the
     heading; this one can (for example ``phi = K_15 sin(delta) cos(psi)`` steering into a
