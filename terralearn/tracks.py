@@ -121,7 +121,10 @@ def nearest(track: Track, position: Point) -> TrackPoint:
     proj = start + t[:, None] * delta
     off = position - proj
     dist2 = off[:, 0] ** 2 + off[:, 1] ** 2
-    i = jnp.argmin(dist2)
+    # the first index of the minimum, as two plain reductions: XLA on the CPU runs argmin
+    # as one variadic (value, index) reduction that does not vectorise, about twice slower
+    n = dist2.shape[0]
+    i = jnp.minimum(jnp.min(jnp.where(dist2 == jnp.min(dist2), jnp.arange(n), n)), n - 1)
     tangent = delta[i] / seg_len[i]
     offset = position - proj[i]
     side = tangent[0] * offset[1] - tangent[1] * offset[0]

@@ -32,6 +32,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from .. import sensing
+from .._batching import row_vmap
 from .._types import Key
 from ..control import BaselineParams, Observation, baseline_policy, observe
 from ..dynamics import MoreauStepper
@@ -717,7 +718,9 @@ class Learner(eqx.Module):
         n_probe = self.probe_count
         use_chains = c.fitness != "paper" and self.chain_count > 0
         K1 = self.chain_count + 1
-        predict = jax.vmap(self.model.predict, (0, 0, 0, None))
+        # rows of every enclosing vmap (a batch of rovers) merge into the model call's row
+        # axis: one flat axis vectorises on the CPU where (rovers, rows) does not
+        predict = row_vmap(self.model.predict, (0, 0, 0, None))
         chain_valid = valid[-W - 2 : -2]
         # the chain starts from the estimated poses with the learner's model-based
         # velocities (each the best model's prediction at its step)
@@ -1097,10 +1100,10 @@ class Learner(eqx.Module):
             members = state.control.members
             rows = jnp.concatenate([members, jnp.zeros_like(members[:1])])
             flags = jnp.arange(rows.shape[0]) == members.shape[0]
-            scores = jax.vmap(control_fitness)(rows, flags)
+            scores = row_vmap(control_fitness, (0, 0))(rows, flags)
             candidate_scores, baseline_tracking = scores[:-1], jnp.sqrt(scores[-1])
         else:
-            candidate_scores = jax.vmap(control_fitness)(state.control.members)
+            candidate_scores = row_vmap(control_fitness, (0,))(state.control.members)
             baseline_tracking = jnp.asarray(jnp.nan)
         ctrl_state = self.control_population.tell(state.control, candidate_scores)
         theta_k = ctrl_state.best

@@ -361,3 +361,25 @@ def test_neighbour_challengers_are_the_joint_pattern_around_the_best():
     # clipped to the bounds near the upper one
     top = np.asarray(learner.challengers_around(jnp.array([19.0, 19.0])))
     assert top.max() <= 20.0
+
+
+def test_a_batch_of_rovers_gives_each_single_run_its_numbers():
+    # vmap over seeds and terrains (the throughput benchmark's batch, where the model
+    # calls merge the rovers into their row axis) against one rover at a time
+    scenario = Scenario.paper()
+    learner = Learner.for_scenario(scenario)
+    steps = 60
+
+    @jax.jit
+    def run(key, mu_w):
+        out = simulate(scenario.replace(mu_w=mu_w), learner, key, jnp.asarray(100.0), steps)
+        return out.trace.action, out.trace.controller.estimates.value
+
+    keys = jax.random.split(jax.random.key(3), 2)
+    mu_w = jnp.array([1.0, 0.6])
+    batch_actions, batch_values = jax.vmap(run)(keys, mu_w)
+    for i in range(2):
+        actions, values = run(keys[i], mu_w[i])
+        np.testing.assert_allclose(np.asarray(batch_actions[i]), np.asarray(actions), atol=1e-4)
+        np.testing.assert_allclose(np.asarray(batch_values[i]), np.asarray(values), rtol=1e-4)
+    assert not np.allclose(np.asarray(batch_values[0]), np.asarray(batch_values[1]))

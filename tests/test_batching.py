@@ -1,0 +1,64 @@
+"""``row_vmap``: ``jax.vmap`` whose enclosing vmaps merge into the row axis."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from terralearn import Scenario
+from terralearn._batching import row_vmap
+from terralearn.learn import Learner, LearnerConfig
+
+
+def _rows(shape):
+    k1, k2, k3 = jax.random.split(jax.random.key(0), 3)
+    theta = jnp.array([5.0, 1.0]) * jax.random.uniform(k1, shape + (2,), minval=0.5, maxval=1.5)
+    states = jnp.array([2.0, 0.0, 0.0, 0.5, 1.57, 0.1]) + 0.1 * jax.random.normal(k2, shape + (6,))
+    actions = jnp.array([0.1, 5.0]) + 0.1 * jax.random.normal(k3, shape + (2,))
+    return theta, states, actions
+
+
+def test_the_model_call_under_enclosing_vmaps_gives_the_vmap_numbers():
+    # the learner's model call (the stick/slip stepper, 100 substeps) on (2, 3, 18) rows:
+    # the same arithmetic on the same values, so bit for bit the plain vmap's numbers
+    learner = Learner.for_scenario(Scenario.paper(), LearnerConfig.paper())
+    ctx = learner.context
+    plain = jax.vmap(learner.model.predict, (0, 0, 0, None))
+    merged = row_vmap(learner.model.predict, (0, 0, 0, None))
+    args = _rows((2, 3, 18))
+    a = jax.jit(jax.vmap(jax.vmap(lambda *r: plain(*r, ctx))))(*args)
+    b = jax.jit(jax.vmap(jax.vmap(lambda *r: merged(*r, ctx))))(*args)
+    assert a.shape == b.shape == (2, 3, 18, 6)
+    assert np.all(np.isfinite(np.asarray(a)))
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # and without an enclosing vmap
+    one = [x[0, 0] for x in args]
+    np.testing.assert_array_equal(np.asarray(merged(*one, ctx)), np.asarray(a[0, 0]))
+
+
+def test_closures_and_shared_arguments_batched_by_the_enclosing_vmap():
+    def outer(x, k, ys, scale):
+        # x (float) and k (int) are closed over; scale is a shared argument
+        return row_vmap(lambda y, s: jnp.sin(x) * y * s + k, (0, None))(ys, scale)
+
+    def reference(x, k, ys, scale):
+        return jax.vmap(lambda y, s: jnp.sin(x) * y * s + k, (0, None))(ys, scale)
+
+    xs = jnp.linspace(0.1, 1.0, 3)
+    ks = jnp.arange(3)
+    ys = jnp.arange(15.0).reshape(3, 5)
+    scales = jnp.array([1.0, 2.0, 3.0])
+    for axes in [(0, 0, 0, 0), (0, 0, 0, None), (None, 0, None, 0)]:
+        args = [a if ax == 0 else a[0] for a, ax in zip((xs, ks, ys, scales), axes, strict=True)]
+        got = jax.jit(jax.vmap(outer, axes))(*args)
+        want = jax.vmap(reference, axes)(*args)
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6)
+
+
+def test_pytree_outputs_and_mismatched_rows():
+    f = row_vmap(lambda a, b: {"sum": a + b, "prod": a * b}, (0, 0))
+    out = jax.vmap(f)(jnp.ones((2, 4)), jnp.full((2, 4), 3.0))
+    assert out["sum"].shape == (2, 4)
+    np.testing.assert_array_equal(np.asarray(out["prod"]), 3.0)
+    with pytest.raises(ValueError, match="row count"):
+        f(jnp.ones(4), jnp.ones(5))
