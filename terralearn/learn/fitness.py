@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
+from .._batching import row_vmap
 from ..control import baseline_policy, observe
 from ..sensing import wrap_angle
 from ..tracks import Track, nearest, point_at
@@ -108,7 +109,9 @@ def control_fitness(
         return jnp.sum(weights * errors**2)
 
     starts = jnp.atleast_2d(start)
-    c = jnp.mean(jax.vmap(tracking)(starts)) + jnp.sum(gain_weights * theta_policy**2)
+    # row_vmap: under the learner's map over candidates (and a batch's over rovers) the
+    # starts merge into one flat row axis, not a trailing axis of one start
+    c = jnp.mean(row_vmap(tracking, (0,))(starts)) + jnp.sum(gain_weights * theta_policy**2)
     return jnp.where(jnp.isfinite(c), c, jnp.inf)
 
 
