@@ -4,7 +4,7 @@ The learner maps its model over rows (members, probes, challengers, candidates).
 batch's own ``vmap`` over rovers, a plain ``jax.vmap`` over ``R`` rows gives XLA arrays of
 shape ``(B, R)``; on the CPU the elementwise kernels of the stepper vectorise along the
 minor axis only, so when ``R`` is not a multiple of the vector width (8 or 16 floats) each
-row pays for the scalar tail: at ``R = 18`` a substep costs 2.5x more per row than the same
+row pays for the scalar tail: at ``R = 18`` a substep costs 2.6x more per row than the same
 rows as one flat axis of ``B R`` (measured, ``docs/learner.md`` section 12). :func:`row_vmap`
 is ``jax.vmap(fn, in_axes)`` whose batching rule (``jax.custom_batching.custom_vmap``)
 flattens each enclosing ``vmap`` into the row axis instead, so the stepper always sees one
