@@ -42,6 +42,15 @@ TERRAINS = {
 }
 
 
+def _median_max(times) -> str:
+    """Median (max) of per-seed times [s], a missing time (NaN: the seed never switched or
+    never converged) counted as later than any: "never" where it decides."""
+    t = np.nan_to_num(np.asarray(times, float), nan=np.inf)
+    median, worst = (("never" if np.isinf(v) else f"{v:.1f}") for v in (np.median(t), t.max()))
+    never = int(np.isinf(t).sum())
+    return f"{median} ({worst})" + (f", {never} never" if never else "")
+
+
 def evaluate(name, terrain, seeds, laps, config, policy=None):
     scenario = Scenario.paper().replace(
         slope=math.radians(terrain["slope"]), mu_s=terrain["mu_s"], mu_w=terrain["mu_w"]
@@ -64,7 +73,7 @@ def evaluate(name, terrain, seeds, laps, config, policy=None):
     rows = {}
     within, both, lateral = [], [], []
     cover60, cover_end, id_end, switch, j_tc, t_cs = [], [], [], [], [], []
-    cover_time, mu_s_ok = [], []
+    cover_time, mu_s_ok, spells, far, far_base = [], [], [], [], []
     resets = np.asarray(res.trace.controller.evidence_reset).sum(axis=1)
     escapes = np.asarray(res.trace.controller.velocity_reset).sum(axis=1)
     dt = float(scenario.dt)
@@ -86,6 +95,11 @@ def evaluate(name, terrain, seeds, laps, config, policy=None):
         times = np.asarray(res.trace.time[s, :n])
         dist = np.asarray(res.trace.distance[s, :n])
         t_c = control_convergence_time(times, acted, dist)
+        out = np.abs(dist[k60:]) > 0.05  # spells: runs of steps beyond the band
+        spells.append(int(np.sum(out[1:] & ~out[:-1]) + (out[0] if out.size else 0)))
+        far.append(float(np.abs(dist[k60:]).max()))
+        n_base = int(np.asarray(ref.trace.active[s]).sum())
+        far_base.append(float(np.abs(np.asarray(ref.trace.distance[s, k60:n_base])).max()))
         t_cs.append(t_c)
         window = times >= (t_c if np.isfinite(t_c) else 0.0)
         speed = np.asarray(res.trace.speed_error[s, :n])
@@ -114,11 +128,20 @@ def evaluate(name, terrain, seeds, laps, config, policy=None):
         f"{np.median(escapes):.0f} ({escapes.max()})"
     )
     rows["identifiable at end mu_s, mu_w"] = f"{id_end[:, 0].mean():.0%}, {id_end[:, 1].mean():.0%}"
-    rows["first switch [s] median (max)"] = f"{np.nanmedian(switch):.1f} ({np.nanmax(switch):.1f})"
+    rows["first switch [s] median (max)"] = _median_max(switch)
     rows["laps completed (min)"] = f"{int(np.min(np.asarray(res.metrics.laps)))}"
     rows["J_tot learner / baseline, median (max)"] = f"{np.median(ratio):.2f} ({np.max(ratio):.2f})"
     ratio_tc = np.array(j_tc) / np.asarray(ref.metrics.J_tot)
-    rows["T_c control [s] median (max)"] = f"{np.nanmedian(t_cs):.1f} ({np.nanmax(t_cs):.1f})"
+    rows["T_c control [s] median (max)"] = _median_max(t_cs)
+    rows["learned policy in control by 150 s (T_c <= 150 s)"] = (
+        f"{np.mean(np.nan_to_num(t_cs, nan=np.inf) <= 150.0):.0%}"
+    )
+    rows["spells over 0.05 m from 60 s on, median (max)"] = (
+        f"{np.median(spells):.0f} ({np.max(spells)})"
+    )
+    rows["max distance from 60 s on [m], learner median (max), baseline median"] = (
+        f"{np.median(far):.3f} ({np.max(far):.3f}), {np.median(far_base):.3f}"
+    )
     rows["J_tot learner [T_c, T_f] / baseline, median (max)"] = (
         f"{np.median(ratio_tc):.2f} ({np.max(ratio_tc):.2f})"
     )

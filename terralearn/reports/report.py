@@ -61,15 +61,20 @@ UNITS = {
 
 
 def interval(values) -> dict | None:
-    """Mean and 95% confidence interval over seeds (None where no seed has a value)."""
+    """Mean and 95% confidence interval over the seeds that have a value (None where none
+    has). ``n`` counts those seeds, ``of`` all seeds: a convergence time is missing (None or
+    NaN) for a seed that never converged, and the table says so rather than average over
+    the others as if they were all."""
+    values = list(values)
     x = np.asarray([v for v in values if v is not None and np.isfinite(v)], float)
     if x.size == 0:
         return None
     mean = float(x.mean())
+    counts = {"n": int(x.size), "of": len(values)}
     if x.size == 1:
-        return {"mean": mean, "low": None, "high": None, "n": 1}
+        return {"mean": mean, "low": None, "high": None, **counts}
     half = float(stats.t.ppf(0.975, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size))
-    return {"mean": mean, "low": mean - half, "high": mean + half, "n": int(x.size)}
+    return {"mean": mean, "low": mean - half, "high": mean + half, **counts}
 
 
 def tables_from_runs(runs: list[dict]) -> dict:
@@ -97,13 +102,17 @@ def tables_from_runs(runs: list[dict]) -> dict:
     return out
 
 
-def _cell(stat) -> str:
+def _cell(stat, missing_means="without a value") -> str:
     if stat is None:
         return "n/a"
     mean = stat["mean"]
-    if stat["low"] is None:
-        return f"{mean:.4g}"
-    return f"{mean:.4g} [{stat['low']:.4g}, {stat['high']:.4g}]"
+    text = f"{mean:.4g}"
+    if stat["low"] is not None:
+        text += f" [{stat['low']:.4g}, {stat['high']:.4g}]"
+    missing = stat.get("of", stat["n"]) - stat["n"]
+    if missing:  # e.g. seeds whose policy never converged
+        text += f" ({stat['n']} of {stat['of']} seeds; {missing} {missing_means})"
+    return text
 
 
 def markdown_tables(tables: dict) -> list[str]:
@@ -122,7 +131,9 @@ def markdown_tables(tables: dict) -> list[str]:
         ]
         for key, row in block["rows"].items():
             unit = f" [{UNITS[key]}]" if UNITS[key] else ""
-            measured = " | ".join(_cell(row[c]["measured"]) for c in CONTROLLERS)
+            # a convergence time is missing where that seed never converged
+            means = "never converged" if key.startswith("T_c") else "without a value"
+            measured = " | ".join(_cell(row[c]["measured"], means) for c in CONTROLLERS)
             paper = " | ".join(
                 "n/a" if row[c]["paper"] is None else str(row[c]["paper"]) for c in CONTROLLERS
             )
