@@ -63,6 +63,27 @@ def reference_ahead(track: Track, position, distance):
     return point_at(track, nearest(track, position).arc + distance)[0]
 
 
+def rollout_origins(track: Track, start, desired_speed, look_ahead, horizon: int, context):
+    """What the control rollouts take from their start states alone, ``(S, ...)`` for
+    ``start`` ``(6,)`` or ``(S, 6)``: the observation at each start (the first step's, the
+    same for every candidate) and the reference waypoint ``r_{k+n}``, the track point
+    ``V_d n dt`` beyond the point nearest the start.
+
+    Computed once per start and passed to :func:`control_fitness` as ``origins``, they are
+    not recomputed for every candidate: under a batch of rovers the learner's map over
+    candidates repeats whatever it closes over for each candidate row, so a nearest-point
+    search on the start there ran once per candidate."""
+    starts = jnp.atleast_2d(start)
+    cg_to_rear = context.vehicle.cg_to_rear
+    distance = desired_speed * horizon * context.dt
+
+    def one(s):
+        obs = observe(track, s, desired_speed, look_ahead, context.slope, cg_to_rear)
+        return obs, reference_ahead(track, s[:2], distance)
+
+    return jax.vmap(one)(starts)
+
+
 def control_fitness(
     model,
     context,
@@ -78,6 +99,7 @@ def control_fitness(
     gain_weights,
     baseline=None,
     use_baseline=False,
+    origins=None,
 ):
     """Eqs. 5-7: roll the learned model ``horizon`` (``n``) steps from ``start`` under the
     candidate policy (closed loop: the observation is recomputed at every predicted
@@ -88,20 +110,28 @@ def control_fitness(
 
     With ``baseline`` (:class:`~terralearn.control.BaselineParams`) and ``use_baseline``
     true (it may be traced, so one vmapped call scores the candidates and the baseline
-    side by side), the baseline's Eq. 11 acts in the rollout instead of the policy."""
+    side by side), the baseline's Eq. 11 acts in the rollout instead of the policy.
+    ``origins`` is :func:`rollout_origins` of the same starts (computed here if not
+    given)."""
+    if horizon < 1:
+        raise ValueError(f"control_horizon: {horizon} steps; the rollouts need at least 1")
     cg_to_rear = context.vehicle.cg_to_rear
+    if origins is None:
+        origins = rollout_origins(track, start, desired_speed, look_ahead, horizon, context)
 
-    def body(state, _):
-        obs = observe(track, state, desired_speed, look_ahead, context.slope, cg_to_rear)
+    def act(obs):
         action = policy.action(theta_policy, obs)
         if baseline is not None:
             action = jnp.where(use_baseline, baseline_policy(baseline, obs), action)
-        action = context.vehicle.clip_action(action)
-        return model.predict(theta_model, state, action, context), None
+        return context.vehicle.clip_action(action)
 
-    def tracking(start):
-        final, _ = jax.lax.scan(body, start, None, length=horizon)
-        reference = reference_ahead(track, start[:2], desired_speed * horizon * context.dt)
+    def body(state, _):
+        obs = observe(track, state, desired_speed, look_ahead, context.slope, cg_to_rear)
+        return model.predict(theta_model, state, act(obs), context), None
+
+    def tracking(start, first_observation, reference):
+        after_first = model.predict(theta_model, start, act(first_observation), context)
+        final, _ = jax.lax.scan(body, after_first, None, length=horizon - 1)
         b1 = jnp.stack([jnp.cos(final[4]), jnp.sin(final[4])])
         errors = jnp.stack(
             [reference[0] - final[0], reference[1] - final[1], desired_speed - final[2:4] @ b1]
@@ -111,7 +141,8 @@ def control_fitness(
     starts = jnp.atleast_2d(start)
     # row_vmap: under the learner's map over candidates (and a batch's over rovers) the
     # starts merge into one flat row axis, not a trailing axis of one start
-    c = jnp.mean(row_vmap(tracking, (0,))(starts)) + jnp.sum(gain_weights * theta_policy**2)
+    tracked = row_vmap(tracking, (0, 0, 0))(starts, *origins)
+    c = jnp.mean(tracked) + jnp.sum(gain_weights * theta_policy**2)
     return jnp.where(jnp.isfinite(c), c, jnp.inf)
 
 

@@ -420,6 +420,8 @@ class Learner(eqx.Module):
         config = config or LearnerConfig()
         model = model or FrictionModel()
         policy = policy or GainPolicy()
+        if config.control_horizon < 1:
+            raise ValueError(f"control_horizon: {config.control_horizon}; must be at least 1")
         if config.fallback_rule not in ("threshold", "compare"):
             raise ValueError(
                 f"fallback_rule: {config.fallback_rule!r} is not 'threshold' or 'compare'"
@@ -1076,6 +1078,15 @@ class Learner(eqx.Module):
         recent = jnp.where(valid[-S:, None], recent, learner_state_vec)
 
         compare = c.fallback_rule == "compare"
+        # the start states' observations and reference waypoints, once for all candidates
+        origins = fit.rollout_origins(
+            self.track,
+            recent,
+            self.desired_speed,
+            self.look_ahead,
+            c.control_horizon,
+            self.control_context,
+        )
 
         def control_fitness(theta_k, use_baseline=False):
             return fit.control_fitness(
@@ -1093,6 +1104,7 @@ class Learner(eqx.Module):
                 c.gain_weights,
                 self.baseline if compare else None,
                 use_baseline,
+                origins,
             )
 
         if compare:

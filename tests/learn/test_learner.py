@@ -318,6 +318,17 @@ def test_the_baseline_row_of_the_control_rollouts_drives_the_model_with_eq_11():
     # and it is not the zero-gain policy's rollout
     zero = fit.control_fitness(*args, c.tracking_weights, c.gain_weights)
     assert float(zero) != pytest.approx(expected, rel=1e-2)
+    # the start's observation and waypoint, computed once for all candidates, give the same
+    origins = fit.rollout_origins(
+        track, start, learner.desired_speed, learner.look_ahead, c.control_horizon, ctx
+    )
+    np.testing.assert_allclose(np.asarray(origins[1][0]), reference, atol=1e-6)
+    given = fit.control_fitness(
+        *args, c.tracking_weights, c.gain_weights, learner.baseline, True, origins
+    )
+    assert float(given) == float(got)
+    with pytest.raises(ValueError, match="control_horizon"):
+        Learner.for_scenario(scenario, dataclasses.replace(c, control_horizon=0))
 
 
 def test_compare_rule_switches_only_as_documented(icy_run):
