@@ -192,29 +192,29 @@ def test_a_user_model_structure_plugs_in_without_touching_the_ga(icy_run):
     assert "mu_w =" in learner.model_equations(result.controller_state)
 
 
-def test_several_generations_per_control_step():
-    from terralearn.learn import LearnerConfig
-
-    scenario = Scenario.paper()
-    one = Learner.for_scenario(scenario)
+def test_several_generations_per_control_step(icy_run):
+    # against the module's one-generation run: same terrain, key and length (and so the
+    # same compiled loop for that one)
+    scenario, _, r1 = icy_run
     three = Learner.for_scenario(scenario, LearnerConfig(generations_per_step=3))
-    key, steps = jax.random.key(2), 80
-    r1 = simulate(scenario, one, key, jnp.asarray(100.0), steps)
-    r3 = simulate(scenario, three, key, jnp.asarray(100.0), steps)
+    r3 = simulate(scenario, three, jax.random.key(7), jnp.asarray(100.0), STEPS)
     v1 = np.asarray(r1.trace.controller.estimates.value)
     v3 = np.asarray(r3.trace.controller.estimates.value)
     assert np.all(np.isfinite(v3))
     assert not np.array_equal(v1, v3)  # the extra generations change the search
-    # and it still learns mu_w on the paper scenario within 16 s
-    assert float(v3[-1, 1]) == pytest.approx(1.0, rel=0.05)
+    # and it still learns mu_w (0.6 on this terrain) within the 90 s
+    assert float(v3[-1, 1]) == pytest.approx(0.6, rel=0.05)
 
 
 @pytest.mark.parametrize("smoothing", [0.0, 2.0])
-def test_acting_gains_follow_the_best_through_a_first_order_filter(smoothing):
-    scenario = Scenario.paper()
-    config = dataclasses.replace(LearnerConfig(), gain_smoothing_time=smoothing)
-    learner = Learner.for_scenario(scenario, config)
-    trace = simulate(scenario, learner, jax.random.key(3), jnp.asarray(1.0), 40).trace
+def test_acting_gains_follow_the_best_through_a_first_order_filter(smoothing, icy_run):
+    scenario = icy_run[0]
+    if smoothing == 0.0:  # the default: the module's run
+        trace = icy_run[2].trace
+    else:
+        config = dataclasses.replace(LearnerConfig(), gain_smoothing_time=smoothing)
+        learner = Learner.for_scenario(scenario, config)
+        trace = simulate(scenario, learner, jax.random.key(3), jnp.asarray(1.0), 40).trace
     best = np.asarray(trace.controller.gains)
     acting = np.asarray(trace.controller.acting_gains)
     np.testing.assert_array_equal(acting[0], best[0])
@@ -381,18 +381,18 @@ def test_a_batch_of_rovers_gives_each_single_run_its_numbers():
     # and slip and the GA's ranking amplify that over tens of steps (from step 23 on here),
     # so the comparison covers 20 steps, in which a mix-up of the rovers would show at once
     # (their estimates differ by 85% from step 5 on).
+    # (The runs are as long as the module's, so a single run reuses its compiled loop.)
     scenario = Scenario.paper()
     learner = Learner.for_scenario(scenario)
-    steps = 20
+    compared = 20
 
-    @jax.jit
     def run(key, mu_w):
-        out = simulate(scenario.replace(mu_w=mu_w), learner, key, jnp.asarray(100.0), steps)
-        return out.trace.action, out.trace.controller.estimates.value
+        out = simulate(scenario.replace(mu_w=mu_w), learner, key, jnp.asarray(100.0), STEPS)
+        return out.trace.action[:compared], out.trace.controller.estimates.value[:compared]
 
     keys = jax.random.split(jax.random.key(3), 2)
     mu_w = jnp.array([1.0, 0.6])
-    batch_actions, batch_values = jax.vmap(run)(keys, mu_w)
+    batch_actions, batch_values = jax.jit(jax.vmap(run))(keys, mu_w)
     for i in range(2):
         actions, values = run(keys[i], mu_w[i])
         np.testing.assert_allclose(np.asarray(batch_actions[i]), np.asarray(actions), atol=1e-4)
