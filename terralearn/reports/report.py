@@ -60,6 +60,13 @@ UNITS = {
 }
 
 
+#: What a seed without a value means, per key (docs/learner.md section 8).
+MISSING = {
+    "T_c_control": "never converged",
+    "T_c_dynamics": "never converged or nothing identifiable",
+}
+
+
 def interval(values) -> dict | None:
     """Mean and 95% confidence interval over the seeds that have a value (None where none
     has). ``n`` counts those seeds, ``of`` all seeds: a convergence time is missing (None or
@@ -131,8 +138,9 @@ def markdown_tables(tables: dict) -> list[str]:
         ]
         for key, row in block["rows"].items():
             unit = f" [{UNITS[key]}]" if UNITS[key] else ""
-            # a convergence time is missing where that seed never converged
-            means = "never converged" if key.startswith("T_c") else "without a value"
+            # a convergence time is missing where that seed never converged (for the
+            # dynamics also where no coefficient is identifiable at the end)
+            means = MISSING.get(key, "without a value")
             measured = " | ".join(_cell(row[c]["measured"], means) for c in CONTROLLERS)
             paper = " | ".join(
                 "n/a" if row[c]["paper"] is None else str(row[c]["paper"]) for c in CONTROLLERS
