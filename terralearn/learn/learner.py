@@ -57,6 +57,11 @@ class LearnerConfig(eqx.Module):
         the same rollout cost as 8 candidates from 4 start states, ``docs/learner.md``
         section 7; :meth:`paper` keeps 8).
     elite : ``C_f`` survivors (Table 2: 3). crossover_rate: ``C_r`` (0.67).
+    dynamics_mutation_scale, control_mutation_scale : each child's mutation standard
+        deviation as a multiple of the elite's spread per gene (the paper gives no mutation
+        size): 1 for the dynamics population, whose search the challengers of section 4
+        carry, and 2 for the control population, whose elite otherwise contract before the
+        gains settle (``docs/learner.md`` sections 2 and 7).
     dynamics_horizon : ``m``, steps propagated for Eq. 4 in the paper mode (1).
     control_horizon : ``n``, steps rolled ahead for Eq. 7 (Table 2: 2; default 5, which
         tracks better, see ``docs/learner.md``; :meth:`paper` keeps 2).
@@ -155,6 +160,8 @@ class LearnerConfig(eqx.Module):
     control_size: int = eqx.field(static=True, default=32)
     elite: int = eqx.field(static=True, default=3)
     crossover_rate: float = 0.67
+    dynamics_mutation_scale: float = 1.0
+    control_mutation_scale: float = 2.0
     dynamics_horizon: int = eqx.field(static=True, default=1)
     control_horizon: int = eqx.field(static=True, default=5)
     fitness: str = eqx.field(static=True, default="window")
@@ -213,6 +220,8 @@ class LearnerConfig(eqx.Module):
             fallback_rule="threshold",
             # reports from every step, as before the range test (docs/learner.md section 4)
             range_test=False,
+            # the wider control mutation was measured in the default mode only (section 7)
+            control_mutation_scale=1.0,
         )
 
 
@@ -450,6 +459,7 @@ class Learner(eqx.Module):
             elite=config.elite,
             injected=injected,
             crossover_rate=config.crossover_rate,
+            mutation_scale=config.dynamics_mutation_scale,
         )
         ctrl = Population(
             lower=policy.lower,
@@ -458,6 +468,7 @@ class Learner(eqx.Module):
             elite=config.elite,
             injected=1,
             crossover_rate=config.crossover_rate,
+            mutation_scale=config.control_mutation_scale,
         )
         return cls(
             config=config,

@@ -6,6 +6,7 @@ import numpy as np
 
 from terralearn.learn import Population, inverse_model
 from terralearn.learn import operators as ops
+from terralearn.learn.population import PopulationState
 
 
 def test_selection_favours_rank():
@@ -70,3 +71,22 @@ def test_inverse_model_recovers_a_known_linear_policy():
     A[:3] = 99.0
     K_hat = np.asarray(inverse_model(jnp.asarray(X), jnp.asarray(A), jnp.asarray(valid)))
     np.testing.assert_allclose(K_hat, K, atol=1e-3)
+
+
+def test_mutation_scales_with_the_elite_spread():
+    """A child is its crossed parent plus ``mutation_scale * spread(elite) * z``: for the
+    same key the step from the parent grows linearly with the scale (the bounds far away),
+    and its size per gene matches the elite's spread."""
+    lower, upper = jnp.full(2, -1e3), jnp.full(2, 1e3)
+    members = jnp.array([[0.0, 0.0], [1.0, 4.0], [-1.0, -4.0]] + [[50.0, 50.0]] * 397)
+    fitness = jnp.arange(400.0)  # the three at the top are the elite
+    children = {}
+    for scale in (1.0, 2.0, 3.0):
+        pop = Population(lower=lower, upper=upper, size=400, elite=3, mutation_scale=scale)
+        state = pop.tell(PopulationState(members, fitness, members[0], fitness[0]), fitness)
+        children[scale] = np.asarray(pop.ask(jax.random.key(5), state, jnp.zeros((1, 2))).members)
+    step = children[2.0] - children[1.0]
+    np.testing.assert_allclose(children[3.0] - children[2.0], step, rtol=1e-4, atol=1e-3)
+    spread = np.std(np.asarray(members[:3]), axis=0)  # [0.816, 3.27]
+    child_steps = step[3:-1]  # the 396 children: mutation noise times the spread
+    np.testing.assert_allclose(np.std(child_steps, axis=0), spread, rtol=0.12)
