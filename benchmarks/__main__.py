@@ -94,6 +94,7 @@ def _plots(latency, throughput, out_dir: Path) -> list[str]:
 
 
 def _report(results, walls, plots, machine) -> list[str]:
+    from .identification import DRIVES, worst_ratio
     from .identification import summary as identification_summary
     from .identification import table as identification_table
 
@@ -173,18 +174,38 @@ def _report(results, walls, plots, machine) -> list[str]:
         "",
         "## 3. Identification against established libraries",
         "",
-        "`python -m benchmarks.identification OUT.json`: one logged baseline drive per noise level, "
-        "one objective for all (the learner's one-step pose prediction error with model-carried "
-        "velocities, `benchmarks/identification.py`); budgets of 400 evaluations (50 x 8) for the "
-        "population methods. Errors relative to the truth (mu_s = 5, mu_w = 1); the CRB row is "
-        "the bound's relative standard deviation on the same data. Q is the objective at each "
-        "estimate (at the truth in the CRB row): a method with a smaller error but a larger Q "
-        "than another has not found this drive's minimiser; it stopped nearer the truth by "
-        "chance (one drive per row, so an error can fall either side of the bound).",
+        "`python -m benchmarks.identification OUT.json`: "
+        f"{DRIVES} logged baseline drives (seeds) per noise level, one objective for all "
+        "(the learner's one-step pose prediction error with model-carried velocities, "
+        "`benchmarks/identification.py`); budgets of 400 evaluations (50 x 8) for the "
+        "population methods, run on every drive. Errors relative to the truth (mu_s = 5, "
+        "mu_w = 1): the root mean square over the drives and, in brackets, the largest; the CRB "
+        "row is the root mean square of the drives' bounds on the relative standard deviation, "
+        "the bound on an unbiased estimator's standard deviation. Q is the objective at each "
+        "estimate, the mean over the drives (at the truth in the CRB row): methods with the "
+        "same Q found the same minimisers, and their errors differ only where the objective "
+        "is flat. One drive alone cannot rank methods that find the minimum: each lands off "
+        "the truth by that drive's noise, about one bound either way. Wall times are for all "
+        "drives (the GA and evosax run them side by side under `jax.vmap`, pycma's instances "
+        "in lockstep with one batched evaluation, `least_squares` one after another).",
         "",
         *identification_table(ide),
         "",
-        "GA against the peers, `mu_w`: " + identification_summary(ide),
+        "GA against the peers, `mu_w` RMS error: " + identification_summary(ide),
+        "",
+        "Target: the GA's `mu_w` error within 2x of the best peer's at every data length and "
+        "noise level. "
+        + "; ".join(
+            f"{label}: {'met' if worst_ratio(ide, name) <= 2 else 'not met'} (at worst "
+            f"{worst_ratio(ide, name):.2f}x)"
+            for label, name in (
+                ("The learner's dynamics population", "terralearn Population (GA)"),
+                ("with mutation scale 2", "terralearn Population (GA), mutation scale 2"),
+            )
+        )
+        + ". The learner itself does not search with its population alone: its challengers "
+        "(`docs/learner.md` section 4) carry the dynamics search, and the wider mutation made "
+        "the learner's identification worse (section 7 there).",
         "",
         "## 4. Memory over a one-hour online run (one core)",
         "",

@@ -1,11 +1,11 @@
 """Identification of ``mu_s, mu_w`` against established libraries (issue 6, item 3).
 
-One logged noisy drive (the baseline on the paper scenario: estimator states and applied
-actions) and one objective for every method, the learner's: the whitened one-step pose
-prediction error of the Appendix model, each prediction starting from the estimated pose
-with the velocities the model itself predicted one step earlier (pose resets, velocities
-carried; the estimator's velocities are too poor to start from, ``docs/model.md``
-section 7 - from them every method lands 40% off in ``mu_w``),
+Several logged noisy drives (the baseline on the paper scenario, one per seed: estimator
+states and applied actions) and one objective for every method, the learner's: the
+whitened one-step pose prediction error of the Appendix model, each prediction starting
+from the estimated pose with the velocities the model itself predicted one step earlier
+(pose resets, velocities carried; the estimator's velocities are too poor to start
+from, ``docs/model.md`` section 7 - from them every method lands 40% off in ``mu_w``),
 
     v_j(theta) = f(theta, [pose_{j-1}, v_{j-1}(theta)], a_{j-1})_v,
     Q(theta) = mean_j sum_c ((pose_{j+1,c} - f(theta, [pose_j, v_j(theta)], a_j)_c) / sigma_c)^2,
@@ -23,7 +23,17 @@ Beside them the Cramer-Rao bound of the same data: ``sqrt(diag((J^T Sigma^-1 J)^
 at the true coefficients, with ``Sigma`` the per-component residual variance at the truth
 (so it includes the estimator's error, which this objective propagates). Reported for 5
 to 120 s of driving and two noise levels; wall times after compilation (the objective and
-each method's loop are compiled once per data length, the drive passed as an argument).
+each method's loop are compiled once per data length, the drives passed as an argument).
+
+Why several drives: on one drive every method that finds the objective's minimum lands
+at the same place, and that place is off the truth by the drive's noise, about one
+bound's standard deviation either way. Which method stops nearer the truth is then
+chance (on one drive a method that stopped at a higher ``Q`` was once 8x nearer). Each
+error below is the root mean square over the drives, the quantity the bound limits, and
+beside it the largest; the bound is the root mean square of the drives' bounds. The
+population methods run the drives side by side (``jax.vmap`` for the GA and evosax, pycma's
+instances in lockstep with one batched evaluation); ``least_squares`` runs them one after
+another. The wall time is for all drives.
 """
 
 from __future__ import annotations
@@ -40,6 +50,7 @@ from terralearn.experiment.run import baseline_controller, simulate
 from terralearn.learn import Learner, LearnerConfig, Population
 
 DURATIONS = (5.0, 30.0, 120.0)
+DRIVES = 4
 TRUTH = np.array([5.0, 1.0])
 LOWER, UPPER = np.zeros(2), np.full(2, 20.0)
 BUDGET_GENERATIONS, POPULATION = 50, 8
@@ -79,6 +90,7 @@ class Objective:
         self.residuals = jax.jit(self._residuals)
         self.jacobian = jax.jit(jax.jacfwd(self._residuals))
         self.q_batch = jax.jit(jax.vmap(self._q, in_axes=(0, None)))
+        self.q_drives = jax.jit(jax.vmap(jax.vmap(self._q, in_axes=(0, None))))
 
     @staticmethod
     def data(scenario, estimates, actions, transitions: int) -> dict:
@@ -90,6 +102,16 @@ class Objective:
             "actions": jnp.asarray(actions[1 : transitions + 1]),
             "sigma": jnp.asarray(sigma, jnp.float32),
         }
+
+    @staticmethod
+    def stack(datas: list[dict]) -> dict:
+        """Drives of one length as one batch: every leaf gains a leading drive axis."""
+        return jax.tree.map(lambda *leaves: jnp.stack(leaves), *datas)
+
+    @staticmethod
+    def drive(data: dict, index: int) -> dict:
+        """Drive ``index`` of a stacked batch."""
+        return jax.tree.map(lambda leaf: leaf[index], data)
 
     def _residuals(self, theta, data):
         velocities, pose = jnp.array([2, 3, 5]), jnp.array([0, 1, 4])
@@ -121,65 +143,111 @@ def cramer_rao(objective, data, truth):
     return np.sqrt(np.diag(np.linalg.inv(fisher)))
 
 
-_POPULATION = Population(lower=jnp.asarray(LOWER), upper=jnp.asarray(UPPER))
+def _population(mutation_scale: float | None = None) -> Population:
+    """The learner's dynamics population as ``LearnerConfig()`` sets it (size, elite,
+    crossover rate, mutation scale unless given) on the benchmark's bounds, with Table 2's
+    one injected member, uniformly random."""
+    config = LearnerConfig()
+    return Population(
+        lower=jnp.asarray(LOWER),
+        upper=jnp.asarray(UPPER),
+        size=config.dynamics_size,
+        elite=config.elite,
+        injected=1,
+        crossover_rate=config.crossover_rate,
+        mutation_scale=config.dynamics_mutation_scale if mutation_scale is None else mutation_scale,
+    )
+
+
+_POPULATION = _population()
+_INIT = jax.jit(jax.vmap(_POPULATION.init))  # one population per drive
+_TELL = jax.jit(jax.vmap(_POPULATION.tell))
 
 
 @functools.cache
 def _ga_generation(objective):
-    @jax.jit
-    def generation(state, key, data):
+    """One generation on every drive; the population (its mutation scale) an argument."""
+
+    def generation(population, state, key, data):
         key_ask, key_new = jax.random.split(key)
-        state = _POPULATION.tell(state, objective.q_batch(state.members, data))
+        state = population.tell(state, objective.q_batch(state.members, data))
         new = LOWER + (UPPER - LOWER) * jax.random.uniform(key_new, (1, 2))
-        return _POPULATION.ask(key_ask, state, new)
+        return population.ask(key_ask, state, new)
 
-    return generation
+    return jax.jit(jax.vmap(generation, in_axes=(None, 0, 0, 0)))
 
 
-def _terralearn_ga(objective, data, key):
+@jax.jit
+def _generation_keys(keys):
+    """``(generations, drives)`` keys, one sequence per drive."""
+    return jax.vmap(lambda key: jax.random.split(key, BUDGET_GENERATIONS), out_axes=1)(keys)
+
+
+def _terralearn_ga(objective, data, keys, mutation_scale=None):
+    population = _population(mutation_scale)
     generation = _ga_generation(objective)
-    state = _POPULATION.init(key)
-    for k in jax.random.split(key, BUDGET_GENERATIONS):
-        state = generation(state, k, data)
-    return np.asarray(_POPULATION.tell(state, objective.q_batch(state.members, data)).best)
+    state = _INIT(keys)
+    for k in _generation_keys(keys):
+        state = generation(population, state, k, data)
+    fitness = objective.q_drives(state.members, data)
+    return np.asarray(_TELL(state, fitness).best)
 
 
-def _least_squares(objective, data, key):
+def _least_squares(objective, data, keys):
     from scipy.optimize import least_squares
 
     def theta32(t):
         return jnp.asarray(t, jnp.float32)
 
-    fit = least_squares(
-        lambda t: np.asarray(objective.residuals(theta32(t), data), float).reshape(-1),
-        x0=(LOWER + UPPER) / 2,
-        jac=lambda t: np.asarray(objective.jacobian(theta32(t), data), float).reshape(-1, 2),
-        bounds=(LOWER, UPPER),
-        method="trf",
-        x_scale="jac",
-    )
-    return fit.x
+    estimates = []
+    for index in range(len(keys)):
+        drive = Objective.drive(data, index)
+        fit = least_squares(
+            lambda t, d=drive: np.asarray(objective.residuals(theta32(t), d), float).reshape(-1),
+            x0=(LOWER + UPPER) / 2,
+            jac=lambda t, d=drive: np.asarray(objective.jacobian(theta32(t), d), float).reshape(
+                -1, 2
+            ),
+            bounds=(LOWER, UPPER),
+            method="trf",
+            x_scale="jac",
+        )
+        estimates.append(fit.x)
+    return np.asarray(estimates)
 
 
-def _pycma(objective, data, key):
+def _pycma(objective, data, keys):
+    """One CMA-ES instance per drive, asked and told in lockstep so that each generation's
+    candidates of all drives are scored by one batched call; an instance that has stopped
+    is scored on its last candidates and no longer told."""
     import cma
 
-    es = cma.CMAEvolutionStrategy(
-        list((LOWER + UPPER) / 2),
-        5.0,
-        {
-            "bounds": [list(LOWER), list(UPPER)],
-            "popsize": POPULATION,
-            "maxfevals": BUDGET_GENERATIONS * POPULATION,
-            "seed": int(jax.random.randint(key, (), 1, 2**31 - 1)),
-            "verbose": -9,
-        },
-    )
-    while not es.stop():
-        candidates = es.ask()
+    strategies = [
+        cma.CMAEvolutionStrategy(
+            list((LOWER + UPPER) / 2),
+            5.0,
+            {
+                "bounds": [list(LOWER), list(UPPER)],
+                "popsize": POPULATION,
+                "maxfevals": BUDGET_GENERATIONS * POPULATION,
+                "seed": int(jax.random.randint(key, (), 1, 2**31 - 1)),
+                "verbose": -9,
+            },
+        )
+        for key in keys
+    ]
+    candidates = [None] * len(strategies)
+    while not all(es.stop() for es in strategies):
+        running = [not es.stop() for es in strategies]
+        for i, es in enumerate(strategies):
+            if running[i]:
+                candidates[i] = es.ask()
         thetas = jnp.asarray(np.array(candidates), jnp.float32)
-        es.tell(candidates, list(np.asarray(objective.q_batch(thetas, data), float)))
-    return np.asarray(es.result.xbest)
+        fitness = np.asarray(objective.q_drives(thetas, data), float)
+        for i, es in enumerate(strategies):
+            if running[i]:
+                es.tell(candidates[i], list(fitness[i]))
+    return np.asarray([es.result.xbest for es in strategies])
 
 
 @functools.cache
@@ -189,7 +257,6 @@ def _evosax_generation(objective):
     es = CMA_ES(population_size=POPULATION, solution=jnp.zeros(2))
     params = es.default_params.replace(std_init=jnp.asarray(5.0))
 
-    @jax.jit
     def generation(state, key, data):
         key_ask, key_tell = jax.random.split(key)
         population, state = es.ask(key_ask, state, params)
@@ -200,101 +267,151 @@ def _evosax_generation(objective):
     def init(key):
         return es.init(key, jnp.asarray((LOWER + UPPER) / 2, jnp.float32), params)
 
-    return init, generation
+    return jax.jit(jax.vmap(init)), jax.jit(jax.vmap(generation))
 
 
-def _evosax(objective, data, key):
+def _evosax(objective, data, keys):
     init, generation = _evosax_generation(objective)
-    key, key_init = jax.random.split(key)
-    state = init(key_init)
-    for k in jax.random.split(key, BUDGET_GENERATIONS):
+    split = jax.vmap(jax.random.split)(keys)
+    state = init(split[:, 1])
+    for k in _generation_keys(split[:, 0]):
         state = generation(state, k, data)
     return np.asarray(state.best_solution)
 
 
-def _compile(objective, data, key):
+def _compile(objective, data, keys):
     """Compile everything the methods call for this data length: the objective (its
-    residuals and Jacobian are compiled by the bound), and one generation of each
-    population method's loop."""
-    jax.block_until_ready(objective.q_batch(jnp.ones((POPULATION, 2)), data))
-    jax.block_until_ready(_ga_generation(objective)(_POPULATION.init(key), key, data))
+    residuals and Jacobian are compiled by the bound), and two generations of each
+    population method's loop (the second for the state a generation returns, whose types
+    may differ from the initial state's)."""
+    drives = len(keys)
+    jax.block_until_ready(objective.q_drives(jnp.ones((drives, POPULATION, 2)), data))
+    generation = functools.partial(_ga_generation(objective), _POPULATION)
+    jax.block_until_ready(generation(generation(_INIT(keys), keys, data), keys, data))
     init, generation = _evosax_generation(objective)
-    jax.block_until_ready(generation(init(key), key, data))
+    jax.block_until_ready(generation(generation(init(keys), keys, data), keys, data))
 
 
 METHODS = (
     ("terralearn Population (GA)", _terralearn_ga),
+    (
+        "terralearn Population (GA), mutation scale 2",
+        functools.partial(_terralearn_ga, mutation_scale=2.0),
+    ),
     ("scipy least_squares", _least_squares),
     ("pycma CMA-ES", _pycma),
     ("evosax CMA-ES", _evosax),
 )
 
 
-def run(noise_factors=(1.0, 10.0), durations=DURATIONS, seed: int = 0):
-    """Rows of ``(noise, seconds, method, mu_s error, mu_w error, wall_s, Q)`` (relative
-    errors; ``Q`` the objective at the method's estimate); method ``"CRB"`` holds the
-    bound's relative standard deviations and ``Q`` at the truth. Wall times are after
-    compilation (``_compile``, once per data length)."""
-    drives = [logged_drive(factor, max(durations), seed) for factor in noise_factors]
-    objective = Objective(drives[0][2])  # the noise level does not enter the model
-    key = jax.random.key(seed)
+def run(noise_factors=(1.0, 10.0), durations=DURATIONS, drives: int = DRIVES, seed: int = 0):
+    """Rows of ``(noise, seconds, method, mu_s error, mu_w error, wall_s, Q, mu_s max,
+    mu_w max)``: relative errors, root mean square over ``drives`` logged drives (seeds
+    ``seed ..``) and their largest; ``Q`` the objective at the method's estimate, mean
+    over the drives. Method ``"CRB"`` holds the root mean square of the drives' bounds
+    (relative standard deviations) and ``Q`` at the truth. Wall times are for all drives,
+    after compilation (``_compile``, once per data length)."""
+    logs = {
+        factor: [logged_drive(factor, max(durations), seed + d) for d in range(drives)]
+        for factor in noise_factors
+    }
+    objective = Objective(logs[noise_factors[0]][0][2])  # the noise does not enter the model
+    keys = jax.random.split(jax.random.key(seed), drives)
     rows = []
-    for factor, (estimates, actions, scenario) in zip(noise_factors, drives, strict=True):
+    for factor in noise_factors:
         for seconds in durations:
-            transitions = int(round(seconds / float(scenario.dt)))
-            data = Objective.data(scenario, estimates, actions, transitions)
-            crb = cramer_rao(objective, data, TRUTH) / TRUTH
-            q_truth = _q(objective, TRUTH, data)
-            rows.append((factor, seconds, "CRB (rel. std)", crb[0], crb[1], float("nan"), q_truth))
+            transitions = int(round(seconds / float(logs[factor][0][2].dt)))
+            data = Objective.stack(
+                [Objective.data(sc, est, act, transitions) for est, act, sc in logs[factor]]
+            )
+            crb = np.array(
+                [cramer_rao(objective, Objective.drive(data, d), TRUTH) for d in range(drives)]
+            )
+            q_truth = _q(objective, np.tile(TRUTH, (drives, 1)), data)
+            rms = np.sqrt(np.mean((crb / TRUTH) ** 2, axis=0))
+            rows.append(
+                (factor, seconds, "CRB (rel. std)", *rms, float("nan"), q_truth, *(np.nan,) * 2)
+            )
             if factor == noise_factors[0]:
-                _compile(objective, data, key)  # the same shapes at every noise level
+                _compile(objective, data, keys)  # the same shapes at every noise level
             for name, method in METHODS:
                 start = time.perf_counter()
-                theta = method(objective, data, key)
+                thetas = np.asarray(method(objective, data, keys), float)
                 wall = time.perf_counter() - start
-                error = np.abs(np.asarray(theta, float) - TRUTH) / TRUTH
-                q = _q(objective, theta, data)
-                rows.append((factor, seconds, name, error[0], error[1], wall, q))
+                error = np.abs(thetas - TRUTH) / TRUTH  # (drives, 2)
+                rms = np.sqrt(np.mean(error**2, axis=0))
+                q = _q(objective, thetas, data)
+                rows.append((factor, seconds, name, *rms, wall, q, *error.max(axis=0)))
     return rows
 
 
-def _q(objective, theta, data) -> float:
-    thetas = jnp.asarray(np.asarray(theta, float)[None], jnp.float32)
-    return float(objective.q_batch(jnp.repeat(thetas, POPULATION, 0), data)[0])
+def _q(objective, thetas, data) -> float:
+    """Mean over the drives of the objective at one estimate per drive (each repeated over
+    the population's shape, which reuses the compiled objective)."""
+    thetas = jnp.asarray(np.asarray(thetas, float)[:, None], jnp.float32)
+    q = objective.q_drives(jnp.repeat(thetas, POPULATION, 1), data)[:, 0]
+    return float(jnp.mean(q))
+
+
+def _groups(rows):
+    """Per noise level and data length: the bound's row, terralearn's rows, the peers'."""
+    for factor, seconds in sorted({(r[0], r[1]) for r in rows}):
+        group = [r for r in rows if (r[0], r[1]) == (factor, seconds)]
+        bound = next(r for r in group if r[2].startswith("CRB"))
+        ours = [r for r in group if r[2].startswith("terralearn")]
+        peers = [r for r in group if r is not bound and r not in ours]
+        yield factor, seconds, bound, ours, peers
 
 
 def summary(rows) -> str:
-    """How the GA's ``mu_w`` error compares with the best peer's, and with the best peer
-    by the objective (the method that found the lowest ``Q``), at each noise level and
-    data length."""
+    """How each GA row's ``mu_w`` error (root mean square over the drives) compares with
+    the best peer's, with the peer that found the lowest mean ``Q``, and with the bound, at
+    each noise level and data length."""
     parts = []
-    keys = sorted({(r[0], r[1]) for r in rows})
-    for factor, seconds in keys:
-        group = [r for r in rows if (r[0], r[1]) == (factor, seconds)]
-        group = [r for r in group if not r[2].startswith("CRB")]
-        ga = next(r for r in group if r[2].startswith("terralearn"))
-        peers = [r for r in group if r is not ga]
+    for factor, seconds, bound, ours, peers in _groups(rows):
         best = min(peers, key=lambda r: r[4])
         lowest = min(peers, key=lambda r: r[6])
         noise = "Table 1" if factor == 1 else f"{factor:g}x"
-        parts.append(
-            f"{noise}, {seconds:g} s: {ga[4] / best[4]:.2f}x the best peer's error ({best[2]}), "
-            f"{ga[4] / lowest[4]:.2f}x that of the lowest-Q peer ({lowest[2]}); "
-            f"Q {ga[6]:.4f} against {lowest[6]:.4f}"
+        ratios = ", ".join(
+            f"{'GA, ' + r[2].split(', ')[-1] if ', ' in r[2] else 'GA'}: "
+            f"{r[4] / best[4]:.2f}x / {r[4] / lowest[4]:.2f}x / {r[4] / bound[4]:.2f}x"
+            for r in ours
         )
-    return "; ".join(parts) + "."
+        parts.append(
+            f"{noise}, {seconds:g} s (best peer {best[2]}, lowest-Q peer {lowest[2]}): {ratios}"
+        )
+    return (
+        "the GA's error over the best peer's / over the lowest-Q peer's / over the bound; "
+        + "; ".join(parts)
+        + "."
+    )
+
+
+def worst_ratio(rows, name: str = "terralearn Population (GA)") -> float:
+    """The largest, over noise levels and data lengths, of the ``mu_w`` error of the GA row
+    ``name`` over the best peer's (issue 6's target: at most 2)."""
+    ratios = []
+    for _, _, _, ours, peers in _groups(rows):
+        ga = next(r for r in ours if r[2] == name)
+        ratios.append(ga[4] / min(r[4] for r in peers))
+    return max(ratios)
 
 
 def table(rows) -> list[str]:
     lines = [
-        "| pose noise | data [s] | method | mu_s rel. error | mu_w rel. error | wall [s] | Q |",
+        "| pose noise | data [s] | method | mu_s rel. error, RMS (max) "
+        "| mu_w rel. error, RMS (max) | wall [s] | Q (mean) |",
         "|---|---|---|---|---|---|---|",
     ]
-    for factor, seconds, name, e_s, e_w, wall, q in rows:
+    for factor, seconds, name, e_s, e_w, wall, q, m_s, m_w in rows:
         noise = "Table 1" if factor == 1 else f"{factor:g}x Table 1"
         wall_text = "" if not np.isfinite(wall) else f"{wall:.3f}"
+        cells = [
+            f"{e:.2e}" + ("" if not np.isfinite(m) else f" ({m:.2e})")
+            for e, m in ((e_s, m_s), (e_w, m_w))
+        ]
         lines.append(
-            f"| {noise} | {seconds:g} | {name} | {e_s:.2e} | {e_w:.2e} | {wall_text} | {q:.4f} |"
+            f"| {noise} | {seconds:g} | {name} | {cells[0]} | {cells[1]} | {wall_text} | {q:.4f} |"
         )
     return lines
 
