@@ -51,14 +51,14 @@ def _median_max(times) -> str:
     return f"{median} ({worst})" + (f", {never} never" if never else "")
 
 
-def evaluate(name, terrain, seeds, laps, config, policy=None):
+def evaluate(name, terrain, seeds, laps, config, policy=None, key=0):
     scenario = Scenario.paper().replace(
         slope=math.radians(terrain["slope"]), mu_s=terrain["mu_s"], mu_w=terrain["mu_w"]
     )
     truth = np.array([terrain["mu_s"], terrain["mu_w"]])
     learner = Learner.for_scenario(scenario, config, policy=policy)
     steps = default_steps(scenario, laps)
-    keys = jax.random.split(jax.random.key(0), seeds)
+    keys = jax.random.split(jax.random.key(key), seeds)
     laps_arr = jnp.asarray(float(laps))
     run = jax.jit(jax.vmap(lambda k: simulate(scenario, learner, k, laps_arr, steps)))
     base = jax.jit(
@@ -160,6 +160,9 @@ def main(argv=None):
     parser.add_argument("--paper-mode", action="store_true", help="LearnerConfig.paper()")
     parser.add_argument("--set", default="{}", help="JSON of LearnerConfig overrides")
     parser.add_argument(
+        "--key", type=int, default=0, help="root PRNG key of the seeds (another set of seeds)"
+    )
+    parser.add_argument(
         "--policy", default="paper", choices=["paper", "slope-frame"], help="policy form"
     )
     args = parser.parse_args(argv)
@@ -177,12 +180,13 @@ def main(argv=None):
     config = dataclasses.replace(config, **overrides)
     names = args.terrains.split(",")
     table = {
-        name: evaluate(name, TERRAINS[name], args.seeds, args.laps, config, policy)
+        name: evaluate(name, TERRAINS[name], args.seeds, args.laps, config, policy, args.key)
         for name in names
     }
     keys = list(next(iter(table.values())))
     mode = "paper mode" if args.paper_mode else "default"
-    print(f"{args.seeds} seeds, {args.laps} laps, {mode}, policy {args.policy}")
+    seeds = f"{args.seeds} seeds" + (f" (key {args.key})" if args.key else "")
+    print(f"{seeds}, {args.laps} laps, {mode}, policy {args.policy}")
     print("| | " + " | ".join(f"{n} {TERRAINS[n]}" for n in names) + " |")
     print("|---" * (len(names) + 1) + "|")
     for k in keys:
