@@ -200,12 +200,14 @@ def _report(results, walls, plots, machine) -> list[str]:
             f"{worst_ratio(ide, name):.2f}x)"
             for label, name in (
                 ("The learner's dynamics population", "terralearn Population (GA)"),
-                ("with mutation scale 2", "terralearn Population (GA), mutation scale 2"),
+                ("with the success rule", "terralearn Population (GA), success rule"),
             )
         )
-        + ". The learner itself does not search with its population alone: its challengers "
-        "(`docs/learner.md` section 4) carry the dynamics search, and the wider mutation made "
-        "the learner's identification worse (section 7 there).",
+        + ". Without the success rule (`Population.step_adaptation`, `docs/learner.md` "
+        "section 7) the elite contract faster than the population descends, and it stalls "
+        "on some drives; the rule widens the mutation while the children keep beating the "
+        "elite. The learner keeps it off: its challengers (section 4 there) carry its "
+        "dynamics search, and the rule made its identification worse.",
         "",
         "## 4. Memory over a one-hour online run (one core)",
         "",

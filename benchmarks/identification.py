@@ -54,6 +54,7 @@ DRIVES = 4
 TRUTH = np.array([5.0, 1.0])
 LOWER, UPPER = np.zeros(2), np.full(2, 20.0)
 BUDGET_GENERATIONS, POPULATION = 50, 8
+SUCCESS_RULE_DAMPING = 2.0  # Population.step_adaptation of the second GA row
 
 
 def logged_drive(noise_factor: float, seconds: float, seed: int = 0):
@@ -143,11 +144,13 @@ def cramer_rao(objective, data, truth):
     return np.sqrt(np.diag(np.linalg.inv(fisher)))
 
 
-def _population(mutation_scale: float | None = None) -> Population:
+def _population(step_adaptation: float | None = None) -> Population:
     """The learner's dynamics population as ``LearnerConfig()`` sets it (size, elite,
-    crossover rate, mutation scale unless given) on the benchmark's bounds, with Table 2's
-    one injected member, uniformly random."""
+    crossover rate, mutation scale, the success rule's damping unless given) on the
+    benchmark's bounds, with Table 2's one injected member, uniformly random."""
     config = LearnerConfig()
+    if step_adaptation is None:
+        step_adaptation = config.dynamics_step_adaptation
     return Population(
         lower=jnp.asarray(LOWER),
         upper=jnp.asarray(UPPER),
@@ -155,7 +158,8 @@ def _population(mutation_scale: float | None = None) -> Population:
         elite=config.elite,
         injected=1,
         crossover_rate=config.crossover_rate,
-        mutation_scale=config.dynamics_mutation_scale if mutation_scale is None else mutation_scale,
+        mutation_scale=config.dynamics_mutation_scale,
+        step_adaptation=step_adaptation,
     )
 
 
@@ -166,7 +170,7 @@ _TELL = jax.jit(jax.vmap(_POPULATION.tell))
 
 @functools.cache
 def _ga_generation(objective):
-    """One generation on every drive; the population (its mutation scale) an argument."""
+    """One generation on every drive; the population (its settings) an argument."""
 
     def generation(population, state, key, data):
         key_ask, key_new = jax.random.split(key)
@@ -183,8 +187,8 @@ def _generation_keys(keys):
     return jax.vmap(lambda key: jax.random.split(key, BUDGET_GENERATIONS), out_axes=1)(keys)
 
 
-def _terralearn_ga(objective, data, keys, mutation_scale=None):
-    population = _population(mutation_scale)
+def _terralearn_ga(objective, data, keys, step_adaptation=None):
+    population = _population(step_adaptation)
     generation = _ga_generation(objective)
     state = _INIT(keys)
     for k in _generation_keys(keys):
@@ -295,8 +299,8 @@ def _compile(objective, data, keys):
 METHODS = (
     ("terralearn Population (GA)", _terralearn_ga),
     (
-        "terralearn Population (GA), mutation scale 2",
-        functools.partial(_terralearn_ga, mutation_scale=2.0),
+        "terralearn Population (GA), success rule",
+        functools.partial(_terralearn_ga, step_adaptation=SUCCESS_RULE_DAMPING),
     ),
     ("scipy least_squares", _least_squares),
     ("pycma CMA-ES", _pycma),

@@ -62,6 +62,12 @@ class LearnerConfig(eqx.Module):
         size): 1 for the dynamics population, whose search the challengers of section 4
         carry, and 2 for the control population, whose elite otherwise contract before the
         gains settle (``docs/learner.md`` sections 2 and 7).
+    dynamics_step_adaptation, control_step_adaptation : damping of the one-fifth success
+        rule on each population's mutation step (``Population.step_adaptation``; 0, the
+        default, turns it off). Off in both: at 2 in the dynamics population it made the
+        learner's identification worse, as the wider mutation did (``docs/learner.md``
+        section 7); a population used alone on a fixed objective needs it
+        (``benchmarks/identification.py``).
     dynamics_horizon : ``m``, steps propagated for Eq. 4 in the paper mode (1).
     control_horizon : ``n``, steps rolled ahead for Eq. 7 (Table 2: 2; default 5, which
         tracks better, see ``docs/learner.md``; :meth:`paper` keeps 2).
@@ -162,6 +168,8 @@ class LearnerConfig(eqx.Module):
     crossover_rate: float = 0.67
     dynamics_mutation_scale: float = 1.0
     control_mutation_scale: float = 2.0
+    dynamics_step_adaptation: float = 0.0
+    control_step_adaptation: float = 0.0
     dynamics_horizon: int = eqx.field(static=True, default=1)
     control_horizon: int = eqx.field(static=True, default=5)
     fitness: str = eqx.field(static=True, default="window")
@@ -460,6 +468,7 @@ class Learner(eqx.Module):
             injected=injected,
             crossover_rate=config.crossover_rate,
             mutation_scale=config.dynamics_mutation_scale,
+            step_adaptation=config.dynamics_step_adaptation,
         )
         ctrl = Population(
             lower=policy.lower,
@@ -469,6 +478,7 @@ class Learner(eqx.Module):
             injected=1,
             crossover_rate=config.crossover_rate,
             mutation_scale=config.control_mutation_scale,
+            step_adaptation=config.control_step_adaptation,
         )
         return cls(
             config=config,

@@ -8,6 +8,12 @@ inverse model for control), so there is one signature for both roles.
 A generation: rank the evaluated population; the top ``C_f`` survive unchanged; the
 ``size - C_f - C_n`` children come from Gaussian-rank-selected parent pairs by blend
 crossover (rate ``C_r``) and are all mutated; ``C_n`` injected members complete it.
+
+The mutation's standard deviation follows the elite's spread per gene, times
+``mutation_scale``, times an optional step factor adapted by Rechenberg's one-fifth success
+rule (``step_adaptation``; ``docs/learner.md`` section 7): where a generation's children
+keep beating the elite, the population is walking down a slope faster than its shrinking
+spread lets it, and the factor grows.
 """
 
 from __future__ import annotations
@@ -22,13 +28,15 @@ from . import operators
 
 
 class PopulationState(eqx.Module):
-    """Members ``(size, dim)``, their last fitness ``(size,)`` and the best so far in
-    the current generation."""
+    """Members ``(size, dim)``, their last fitness ``(size,)``, the best so far in the
+    current generation, and the log of the mutation's step factor (0 without
+    ``Population.step_adaptation``)."""
 
     members: Float[Array, "P D"]
     fitness: Float[Array, " P"]
     best: Float[Array, " D"]
     best_fitness: Float[Array, ""]
+    log_step: Float[Array, ""]
 
 
 class Population(eqx.Module):
@@ -46,6 +54,13 @@ class Population(eqx.Module):
         elite, per gene (adapts as the population converges).
     mutation_floor : the smallest mutation standard deviation, as a fraction of the
         bound range (keeps the search alive when the elite coincide).
+    step_adaptation : damping ``d`` of the one-fifth success rule on the mutation's step
+        factor; 0 (the default) turns it off. After each evaluation of a generation that
+        :meth:`ask` made, with ``p`` the share of its children fitter than the best
+        survivor, ``log factor += (p - 1/5) / (4/5 d)``, clipped to
+        ``[0, log max_step_factor]``: the factor never goes below 1, so a converged
+        population mutates as it would without the rule.
+    max_step_factor : the largest step factor.
     """
 
     lower: Float[Array, " D"]
@@ -57,6 +72,8 @@ class Population(eqx.Module):
     selection_width: float = 1.0
     mutation_scale: float = 1.0
     mutation_floor: float = 1e-4
+    step_adaptation: float = 0.0
+    max_step_factor: float = 20.0
 
     def __check_init__(self):
         if self.elite < 1 or self.elite + self.injected >= self.size:
@@ -75,14 +92,34 @@ class Population(eqx.Module):
             fitness=jnp.full((self.size,), jnp.inf),
             best=members[0],
             best_fitness=jnp.asarray(jnp.inf),
+            log_step=jnp.zeros((), members.dtype),
         )
 
     def tell(self, state: PopulationState, fitness: Float[Array, " P"]) -> PopulationState:
-        """Record the fitness of the current members (NaN -> +inf) and the best."""
+        """Record the fitness of the current members (NaN -> +inf) and the best, and adapt
+        the step factor on the children's success (``step_adaptation``)."""
         fitness = operators.sanitize_fitness(fitness)
         i = jnp.argmin(fitness)
+        # members from ask are [survivors, children, injected]; ask leaves the survivors'
+        # old (finite) fitness, init leaves +inf: only a generation of children counts.
+        # Branch-free, so the damping may be traced (a sweep over it is a vmap).
+        success = jnp.mean(
+            fitness[self.elite : self.elite + self.children] < jnp.min(fitness[: self.elite])
+        )
+        target = 0.2
+        damping = jnp.asarray(self.step_adaptation)
+        on = damping > 0
+        updated = state.log_step + (success - target) / (
+            (1.0 - target) * jnp.where(on, damping, 1.0)
+        )
+        updated = jnp.clip(updated, 0.0, jnp.log(self.max_step_factor))
+        log_step = jnp.where(on & jnp.isfinite(state.fitness[0]), updated, state.log_step)
         return PopulationState(
-            members=state.members, fitness=fitness, best=state.members[i], best_fitness=fitness[i]
+            members=state.members,
+            fitness=fitness,
+            best=state.members[i],
+            best_fitness=fitness[i],
+            log_step=log_step.astype(state.members.dtype),
         )
 
     def ask(
@@ -101,7 +138,8 @@ class Population(eqx.Module):
         )
         spread = jnp.std(elite, axis=0)
         scale = jnp.maximum(
-            self.mutation_scale * spread, self.mutation_floor * (self.upper - self.lower)
+            self.mutation_scale * jnp.exp(state.log_step) * spread,
+            self.mutation_floor * (self.upper - self.lower),
         )
         mutate_keys = jax.random.split(key_mutate, self.children)
         children = jax.vmap(operators.mutate, (0, 0, None, None, None))(
@@ -113,5 +151,9 @@ class Population(eqx.Module):
             [state.fitness[order[: self.elite]], jnp.full((self.size - self.elite,), jnp.inf)]
         )
         return PopulationState(
-            members=members, fitness=fitness, best=state.best, best_fitness=state.best_fitness
+            members=members,
+            fitness=fitness,
+            best=state.best,
+            best_fitness=state.best_fitness,
+            log_step=state.log_step,
         )

@@ -1,5 +1,6 @@
 """GA operators and one population on hand-built data (issue 3, Tests)."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -83,10 +84,59 @@ def test_mutation_scales_with_the_elite_spread():
     children = {}
     for scale in (1.0, 2.0, 3.0):
         pop = Population(lower=lower, upper=upper, size=400, elite=3, mutation_scale=scale)
-        state = pop.tell(PopulationState(members, fitness, members[0], fitness[0]), fitness)
+        state = pop.tell(PopulationState(members, fitness, members[0], fitness[0], 0.0), fitness)
         children[scale] = np.asarray(pop.ask(jax.random.key(5), state, jnp.zeros((1, 2))).members)
     step = children[2.0] - children[1.0]
     np.testing.assert_allclose(children[3.0] - children[2.0], step, rtol=1e-4, atol=1e-3)
     spread = np.std(np.asarray(members[:3]), axis=0)  # [0.816, 3.27]
     child_steps = step[3:-1]  # the 396 children: mutation noise times the spread
     np.testing.assert_allclose(np.std(child_steps, axis=0), spread, rtol=0.12)
+
+
+def test_success_rule_moves_the_step_factor_by_the_known_amounts():
+    """One-fifth rule with damping 2: ``log factor += (p - 1/5) / (4/5 * 2)``, clipped below
+    at 0; no change after init (no children yet) nor with the rule off."""
+    pop = Population(lower=jnp.zeros(1), upper=jnp.ones(1), size=8, elite=3, step_adaptation=2.0)
+    members = jnp.linspace(0.0, 1.0, 8)[:, None]
+    # after an ask: survivors [0:3] (finite old fitness), children [3:7], injected [7]
+    asked = PopulationState(
+        members, jnp.array([1.0, 2.0, 3.0] + [jnp.inf] * 5), members[0], 1.0, 0.0
+    )
+
+    def after(children_fitness, state=asked, population=pop):
+        fitness = jnp.array([1.0, 2.0, 3.0, *children_fitness, 9.0])
+        return float(population.tell(state, fitness).log_step)
+
+    np.testing.assert_allclose(after([0.5, 0.5, 0.5, 0.5]), 0.8 / 1.6)  # all beat the best
+    np.testing.assert_allclose(after([0.5, 5.0, 5.0, 5.0]), 0.05 / 1.6)  # one in four
+    assert after([5.0] * 4) == 0.0  # none: would shrink, held at factor 1
+    grown = eqx.tree_at(lambda s: s.log_step, asked, jnp.asarray(1.0))
+    np.testing.assert_allclose(after([5.0] * 4, grown), 1.0 - 0.2 / 1.6)
+    initial = pop.init(jax.random.key(0))
+    assert float(pop.tell(initial, jnp.arange(8.0)).log_step) == 0.0
+    off = Population(lower=jnp.zeros(1), upper=jnp.ones(1), size=8, elite=3)
+    assert after([0.5] * 4, population=off) == 0.0
+
+
+def test_success_rule_walks_down_a_long_slope_where_the_plain_ga_stalls():
+    """On ``f(x) = sum(x)`` from a tight cluster far up the slope (the stall of the
+    identification benchmark, ``docs/learner.md`` section 7), the plain GA's elite contract
+    faster than they descend; with the success rule the factor grows and the best reaches
+    the bottom of the box."""
+    lower, upper = jnp.zeros(2), jnp.full(2, 1000.0)
+    start = 900.0 + jax.random.uniform(jax.random.key(1), (8, 2))
+    bests = {}
+    for damping in (0.0, 2.0):
+        pop = Population(lower=lower, upper=upper, size=8, elite=3, step_adaptation=damping)
+        state = PopulationState(start, jnp.full((8,), jnp.inf), start[0], jnp.inf, 0.0)
+
+        @jax.jit
+        def generation(state, key, pop=pop):
+            state = pop.tell(state, jnp.sum(state.members, axis=1))
+            return pop.ask(key, state, state.best[None])  # no random jumps
+
+        for key in jax.random.split(jax.random.key(2), 60):
+            state = generation(state, key)
+        bests[damping] = float(jnp.min(jnp.sum(state.members, axis=1)))
+    assert bests[0.0] > 1700.0  # stalled near the start (1800)
+    assert bests[2.0] < 10.0
