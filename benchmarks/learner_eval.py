@@ -9,6 +9,10 @@ at 60 s, at the end and over every step from 60 s on, mu_s within 5% or honestly
 flagged, the evidence resets (prior-data conflicts), identifiability flags, first
 switch time, and J_tot of the learner over the baseline's on the same seeds (both over
 [0, T_f]).
+
+``--known-friction`` pins the friction model's bounds to the true coefficients (+-0.1%):
+the same learner with identification made perfect, so that what falls short is the control
+side's (policy form, control population, fallback rule), not the identification's.
 """
 
 from __future__ import annotations
@@ -26,7 +30,13 @@ from terralearn import Scenario
 from terralearn.experiment import default_steps, simulate
 from terralearn.experiment.convergence import control_convergence_time
 from terralearn.experiment.run import baseline_controller
-from terralearn.learn import Learner, LearnerConfig, SlopeFramePolicy, gain_weights_for
+from terralearn.learn import (
+    FrictionModel,
+    Learner,
+    LearnerConfig,
+    SlopeFramePolicy,
+    gain_weights_for,
+)
 
 TERRAINS = {
     "paper": dict(slope=30.0, mu_s=5.0, mu_w=1.0),
@@ -51,12 +61,21 @@ def _median_max(times) -> str:
     return f"{median} ({worst})" + (f", {never} never" if never else "")
 
 
-def evaluate(name, terrain, seeds, laps, config, policy=None, key=0):
+def known_friction_model(terrain, width=1e-3) -> FrictionModel:
+    """The friction model with its bounds pinned to the terrain's true coefficients
+    (``truth (1 -+ width)``): every member of the dynamics population is then the truth to
+    within ``width``, and what the learner does is its control side alone."""
+    truth = jnp.array([terrain["mu_s"], terrain["mu_w"]], jnp.float32)
+    return FrictionModel(lower=truth * (1.0 - width), upper=truth * (1.0 + width))
+
+
+def evaluate(name, terrain, seeds, laps, config, policy=None, key=0, known_friction=False):
     scenario = Scenario.paper().replace(
         slope=math.radians(terrain["slope"]), mu_s=terrain["mu_s"], mu_w=terrain["mu_w"]
     )
     truth = np.array([terrain["mu_s"], terrain["mu_w"]])
-    learner = Learner.for_scenario(scenario, config, policy=policy)
+    model = known_friction_model(terrain) if known_friction else None
+    learner = Learner.for_scenario(scenario, config, model=model, policy=policy)
     steps = default_steps(scenario, laps)
     keys = jax.random.split(jax.random.key(key), seeds)
     laps_arr = jnp.asarray(float(laps))
@@ -165,6 +184,12 @@ def main(argv=None):
     parser.add_argument(
         "--policy", default="paper", choices=["paper", "slope-frame"], help="policy form"
     )
+    parser.add_argument(
+        "--known-friction",
+        action="store_true",
+        help="pin the friction model's bounds to the true coefficients (+-0.1%%): the control"
+        " side alone, as if identification were perfect",
+    )
     args = parser.parse_args(argv)
     config = LearnerConfig.paper() if args.paper_mode else LearnerConfig()
     overrides = {
@@ -180,11 +205,22 @@ def main(argv=None):
     config = dataclasses.replace(config, **overrides)
     names = args.terrains.split(",")
     table = {
-        name: evaluate(name, TERRAINS[name], args.seeds, args.laps, config, policy, args.key)
+        name: evaluate(
+            name,
+            TERRAINS[name],
+            args.seeds,
+            args.laps,
+            config,
+            policy,
+            args.key,
+            args.known_friction,
+        )
         for name in names
     }
     keys = list(next(iter(table.values())))
     mode = "paper mode" if args.paper_mode else "default"
+    if args.known_friction:
+        mode += ", known friction"
     seeds = f"{args.seeds} seeds" + (f" (key {args.key})" if args.key else "")
     print(f"{seeds}, {args.laps} laps, {mode}, policy {args.policy}")
     print("| | " + " | ".join(f"{n} {TERRAINS[n]}" for n in names) + " |")
