@@ -61,20 +61,12 @@ def _median_max(times) -> str:
     return f"{median} ({worst})" + (f", {never} never" if never else "")
 
 
-def known_friction_model(terrain, width=1e-3) -> FrictionModel:
-    """The friction model with its bounds pinned to the terrain's true coefficients
-    (``truth (1 -+ width)``): every member of the dynamics population is then the truth to
-    within ``width``, and what the learner does is its control side alone."""
-    truth = jnp.array([terrain["mu_s"], terrain["mu_w"]], jnp.float32)
-    return FrictionModel(lower=truth * (1.0 - width), upper=truth * (1.0 + width))
-
-
 def evaluate(name, terrain, seeds, laps, config, policy=None, key=0, known_friction=False):
     scenario = Scenario.paper().replace(
         slope=math.radians(terrain["slope"]), mu_s=terrain["mu_s"], mu_w=terrain["mu_w"]
     )
     truth = np.array([terrain["mu_s"], terrain["mu_w"]])
-    model = known_friction_model(terrain) if known_friction else None
+    model = FrictionModel.pinned(terrain["mu_s"], terrain["mu_w"]) if known_friction else None
     learner = Learner.for_scenario(scenario, config, model=model, policy=policy)
     steps = default_steps(scenario, laps)
     keys = jax.random.split(jax.random.key(key), seeds)

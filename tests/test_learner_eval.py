@@ -1,16 +1,18 @@
-"""``benchmarks/learner_eval.py``'s ``--known-friction``: the friction model pinned to the
-truth keeps every coefficient the dynamics population holds or tries at the truth."""
+"""``FrictionModel.pinned`` (``benchmarks/learner_eval.py --known-friction``): the friction
+model pinned to the truth keeps every coefficient the dynamics population holds or tries at
+the truth."""
 
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
-from benchmarks.learner_eval import TERRAINS, known_friction_model
+from benchmarks.learner_eval import TERRAINS
 from terralearn import Scenario
 from terralearn.control import observe
-from terralearn.learn import Learner
+from terralearn.learn import FrictionModel, Learner
 
 
 def test_known_friction_pins_members_and_challengers_to_the_truth():
@@ -19,7 +21,7 @@ def test_known_friction_pins_members_and_challengers_to_the_truth():
     scenario = Scenario.paper().replace(
         slope=math.radians(terrain["slope"]), mu_s=terrain["mu_s"], mu_w=terrain["mu_w"]
     )
-    learner = Learner.for_scenario(scenario, model=known_friction_model(terrain))
+    learner = Learner.for_scenario(scenario, model=FrictionModel.pinned(*truth))
     start = jnp.asarray(scenario.start)
     obs = observe(scenario.track, start, 0.2, 0.5, scenario.terrain.slope, 0.16)
     state = learner.init(jax.random.key(3), obs)
@@ -42,3 +44,8 @@ def test_known_friction_pins_members_and_challengers_to_the_truth():
     # the default bounds are wide: the same population without the pin strays far
     wide = Learner.for_scenario(scenario).init(jax.random.key(3), obs).dynamics.members
     assert np.max(np.abs(np.asarray(wide) / truth - 1.0)) > 0.5
+
+
+def test_pinned_width_outside_zero_one_is_refused():
+    with pytest.raises(ValueError, match="width"):
+        FrictionModel.pinned(0.4, 0.6, width=0.0)

@@ -53,6 +53,16 @@ class FrictionModel(eqx.Module):
     names: tuple[str, ...] = eqx.field(static=True, default=("mu_s", "mu_w"))
     units: tuple[str, ...] = eqx.field(static=True, default=("[N s/m | -]", "[N s/m | -]"))
 
+    @classmethod
+    def pinned(cls, mu_s, mu_w, width: float = 1e-3) -> FrictionModel:
+        """The model with its bounds pinned to ``[mu_s, mu_w] (1 -+ width)``: a dynamics
+        population that holds these coefficients, to isolate the control side (the
+        ``--known-friction`` diagnostic of ``benchmarks/learner_eval.py``)."""
+        if not 0.0 < width < 1.0:
+            raise ValueError(f"width: {width}; must be in (0, 1)")
+        centre = jnp.array([mu_s, mu_w], jnp.float32)
+        return cls(lower=centre * (1.0 - width), upper=centre * (1.0 + width))
+
     def predict(self, theta, state: State, action: Action, context: ModelContext) -> State:
         """One control period of the Appendix model with ``mu_s, mu_w = theta``.
 
