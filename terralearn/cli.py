@@ -51,6 +51,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--mu-s", type=_finite, help="lateral friction mu_s (>= 0)")
     run.add_argument("--mu-w", type=_finite, help="longitudinal friction mu_w (>= 0)")
     run.add_argument("--json", action="store_true", help="print one JSON object")
+    run.add_argument(
+        "--known-friction",
+        action="store_true",
+        help="--controller ga: give the learner the true mu_s, mu_w (its friction model pinned"
+        " to them, +-0.1%%): the control side alone",
+    )
     rep = sub.add_parser("reproduce", help="the paper's experiment: tables and figures")
     rep.add_argument("--seeds", type=_integer, help="seeds (default 5, or the config's)")
     rep.add_argument("--laps", type=_integer, help="laps per run (default 10)")
@@ -79,6 +85,8 @@ def _validate_run(args) -> None:
     for flag, value in (("--mu-s", args.mu_s), ("--mu-w", args.mu_w)):
         if value is not None and value < 0.0:
             raise UsageError(f"argument {flag}: must be >= 0, got {value}")
+    if args.known_friction and args.controller != "ga":
+        raise UsageError("argument --known-friction: only with --controller ga")
     if args.controller != "nn":
         for flag, value in (("--network", args.network), ("--save-network", args.save_network)):
             if value is not None:
@@ -119,7 +127,13 @@ def _run(args) -> dict:
     if args.controller == "ga":
         from .experiment.learner_run import run_learner
 
-        out = run_learner(scenario, args.seed, args.laps)
+        model = None
+        if args.known_friction:
+            from .learn import FrictionModel
+
+            model = FrictionModel.pinned(float(scenario.terrain.mu_s), float(scenario.terrain.mu_w))
+        out = run_learner(scenario, args.seed, args.laps, model=model)
+        out["known_friction"] = bool(args.known_friction)
         for key in ("learner", "result", "step_times_s"):
             out.pop(key)
         out.update(_terrain_keys(scenario))
@@ -197,6 +211,7 @@ def _print_learner(out: dict) -> None:
     print(
         f"terralearn run: controller=ga seed={out['seed']} slope={out['slope_deg']:.1f} deg "
         f"mu_s={out['mu_s']:g} mu_w={out['mu_w']:g}"
+        + (" (friction given to the learner: --known-friction)" if out["known_friction"] else "")
     )
     rows = [
         ("laps completed", f"{out['laps']} / {out['laps_target']}"),

@@ -26,6 +26,7 @@ def _run(*args):
         (["--controller", "baseline", "--network", "x.eqx"], "--network"),
         (["--controller", "nn", "--save-network", "/nonexistent/dir/net.eqx"], "--save-network"),
         (["--controller", "nn", "--network", "pyproject.toml"], "--network"),
+        (["--controller", "baseline", "--known-friction"], "--known-friction"),
     ],
 )
 def test_bad_input_is_one_line_exit_2(args, name):

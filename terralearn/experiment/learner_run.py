@@ -40,11 +40,17 @@ def online_step_times(controller, scenario: Scenario, key, measurements) -> np.n
 
 
 def run_learner(
-    scenario: Scenario, seed: int, laps: int, config: LearnerConfig | None = None, time_online=True
+    scenario: Scenario,
+    seed: int,
+    laps: int,
+    config: LearnerConfig | None = None,
+    time_online=True,
+    model=None,
 ) -> dict:
     """Run the GA learner on ``scenario``; returns the summary (see ``terralearn run``),
-    plus ``"result"`` (the batch :class:`RunResult`) and ``"learner"``."""
-    learner = Learner.for_scenario(scenario, config)
+    plus ``"result"`` (the batch :class:`RunResult`) and ``"learner"``. ``model`` is the
+    dynamics model structure (default :class:`~terralearn.learn.FrictionModel`)."""
+    learner = Learner.for_scenario(scenario, config, model=model)
     result, wall = timed_simulate(scenario, learner, seed, laps)
     out = learner_summary(learner, scenario, result, seed, laps, wall)
     if time_online:
