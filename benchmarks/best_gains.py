@@ -1,0 +1,226 @@
+"""The best fixed gain matrix in hindsight: what the paper's policy form can do on a terrain.
+
+Run: ``python -m benchmarks.best_gains [--terrains skid,glaze] [--objective J|band]``.
+
+The learner's control population searches ``a = K [alpha, dV, delta]`` (Eq. 16) with 1 s
+rollouts of a learned model. This script asks what the policy form itself allows: CMA-ES
+(pycma) searches the six gains, within the policy's bounds, on closed loops of the true
+simulator (noise and estimator as in every run; the policy drives from an on-track start at
+the desired speed, from t = 0, for the nominal time of the training laps), starting from the
+least-squares ``K`` of the baseline's own actions (Eqs. 8-10, as the learner seeds its
+population), and scores each ``K`` by
+
+* ``J``: ``J_tot``'s integrand over ``[10 s, T]`` (mean over the training seeds);
+* ``band``: the largest distance to the track over ``[10 s, T]`` (worst training seed),
+  plus 0.01 x the ``J`` score to break ties.
+
+A run whose state is not finite scores 1,000. The best ``K`` found is then evaluated
+from the scenario's own start (0.3 m off the track, at rest), the fixed ``K`` acting from
+t = 0, on other seeds and more laps, against the baseline on the same seeds. A search finds
+a good ``K``, not provably the best: the figures bound from below what the policy form can
+do, and a target the search misses may still be within reach of a time-varying ``K`` (the
+learner's). ``docs/learner.md`` section 7 has the measured results.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from terralearn import Scenario
+from terralearn.control import observe
+from terralearn.experiment import default_steps, simulate
+from terralearn.experiment.loop import PolicyController
+from terralearn.experiment.run import baseline_controller
+from terralearn.learn import GainPolicy
+from terralearn.learn.fitness import inverse_model
+
+from .learner_eval import TERRAINS
+
+BAND = 0.05  # [m], the band of the control convergence time (docs/learner.md section 8)
+
+
+class Gains(eqx.Module):
+    theta: jax.Array
+
+
+def gain_controller(policy: GainPolicy, theta) -> PolicyController:
+    """The fixed ``K = reshape(theta)`` as a closed-loop controller (``acted`` = 1)."""
+    return PolicyController(
+        lambda params, obs: policy.action(params.theta, obs), Gains(theta), controller_id=1
+    )
+
+
+def scenario_for(terrain: dict) -> Scenario:
+    return Scenario.paper().replace(
+        slope=math.radians(terrain["slope"]), mu_s=terrain["mu_s"], mu_w=terrain["mu_w"]
+    )
+
+
+def on_track_start(scenario: Scenario) -> Scenario:
+    """The start moved onto the track's rightmost point, moving up the slope at ``V_d``."""
+    point = np.asarray(scenario.track.points)[0]
+    start = jnp.array([point[0], point[1], 0.0, scenario.desired_speed, math.pi / 2, 0.0])
+    return scenario.replace(start=start)
+
+
+def baseline_fit(scenario: Scenario, policy: GainPolicy, key: int, seconds=60.0):
+    """The search's start: the least-squares ``K`` of the baseline's actions on the policy's
+    features over its first ``seconds`` of driving (Eqs. 8-10's inverse model, as the
+    learner seeds its control population)."""
+    steps = int(round(seconds / float(scenario.dt)))
+    run = simulate(scenario, baseline_controller(), jax.random.key(key), jnp.asarray(1e6), steps)
+    observations = jax.vmap(
+        lambda est: observe(
+            scenario.track,
+            est,
+            scenario.desired_speed,
+            scenario.look_ahead,
+            scenario.terrain.slope,
+            scenario.vehicle.cg_to_rear,
+        )
+    )(run.trace.estimate)
+    features = jax.vmap(policy.features)(observations)
+    K = inverse_model(features, run.trace.action, jnp.ones((steps,), bool))
+    return np.clip(np.asarray(policy.from_matrix(K)), policy.lower, policy.upper)
+
+
+def search(terrain, objective, generations, popsize, seeds, laps, key, sigma=4.0):
+    """CMA-ES over the six gains from :func:`baseline_fit`; returns the best ``theta`` and
+    its score. Every training run lasts the nominal time of ``laps`` laps (no lap target:
+    a gain vector that cuts across the track cannot end its run early)."""
+    import cma
+
+    policy = GainPolicy()
+    scenario = on_track_start(scenario_for(terrain))
+    steps = default_steps(scenario, laps, time_factor=1.0)
+    no_target = jnp.asarray(1e6)
+
+    def score(theta, run_key):
+        r = simulate(scenario, gain_controller(policy, theta), run_key, no_target, steps)
+        window = r.trace.time >= 10.0
+        d = jnp.abs(r.trace.distance)
+        j = jnp.sum(jnp.where(window, d + jnp.abs(r.trace.speed_error), 0.0)) * scenario.dt
+        far = jnp.max(jnp.where(window, d, 0.0))
+        bad = ~jnp.isfinite(j) | ~jnp.isfinite(far)
+        return jnp.where(bad, 1e3, j), jnp.where(bad, 1e3, far)
+
+    keys = jax.random.split(jax.random.key(key), seeds)
+    batch = jax.jit(jax.vmap(lambda th: jax.vmap(lambda k: score(th, k))(keys)))
+    lower, upper = (float(policy.lower[0]), float(policy.upper[0]))
+    x0 = baseline_fit(scenario_for(terrain), policy, key)
+    options = {"bounds": [lower, upper], "popsize": popsize, "seed": key + 1, "verbose": -9}
+    es = cma.CMAEvolutionStrategy(x0, sigma, options)
+    for _ in range(generations):
+        candidates = es.ask()
+        j, far = (np.asarray(x) for x in batch(jnp.asarray(np.array(candidates), jnp.float32)))
+        if objective == "J":
+            values = j.mean(axis=1)
+        else:
+            values = far.max(axis=1) + 0.01 * j.mean(axis=1)
+        es.tell(candidates, values.tolist())
+    return np.asarray(es.result.xbest, np.float32), float(es.result.fbest), x0
+
+
+def evaluate(terrain, theta, seeds, laps, key):
+    """The fixed ``K`` and the baseline from the scenario's start on ``seeds`` seeds."""
+    scenario = scenario_for(terrain)
+    steps = default_steps(scenario, laps)
+    laps_arr = jnp.asarray(float(laps))
+    keys = jax.random.split(jax.random.key(key), seeds)
+    ctrl = gain_controller(GainPolicy(), jnp.asarray(theta))
+    res = jax.jit(jax.vmap(lambda k: simulate(scenario, ctrl, k, laps_arr, steps)))(keys)
+    ref = jax.jit(
+        jax.vmap(lambda k: simulate(scenario, baseline_controller(), k, laps_arr, steps))
+    )(keys)
+    ratio = np.asarray(res.metrics.J_tot) / np.asarray(ref.metrics.J_tot)
+    k60 = int(round(60.0 / float(scenario.dt)))
+    spells, far, out = [], [], []
+    for s in range(seeds):
+        n = int(np.asarray(res.trace.active[s]).sum())
+        d = np.abs(np.asarray(res.trace.distance[s, k60:n]))
+        beyond = d > BAND
+        spells.append(int(np.sum(beyond[1:] & ~beyond[:-1]) + (beyond[0] if d.size else 0)))
+        far.append(float(d.max()) if d.size else 0.0)
+        out.append(float(beyond.mean()) if d.size else 0.0)
+    return {
+        "laps completed (min)": f"{int(np.asarray(res.metrics.laps).min())}",
+        "J_tot fixed K / baseline, median (max)": f"{np.median(ratio):.2f} ({ratio.max():.2f})",
+        "spells over 0.05 m from 60 s on, median (max)": (
+            f"{np.median(spells):.0f} ({max(spells)})"
+        ),
+        "max distance from 60 s on [m], median (max)": f"{np.median(far):.3f} ({max(far):.3f})",
+        "share of steps beyond 0.05 m from 60 s on": f"{np.mean(out):.0%}",
+        "seeds never beyond 0.05 m from 60 s on": f"{np.mean(np.array(spells) == 0):.0%}",
+    }
+
+
+def _usage_error(message: str):
+    print(f"best_gains: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--terrains", default="skid,glaze")
+    parser.add_argument("--objective", default="J,band", help="J, band or both (J,band)")
+    parser.add_argument("--generations", type=int, default=80)
+    parser.add_argument("--popsize", type=int, default=32)
+    parser.add_argument("--train-seeds", type=int, default=3)
+    parser.add_argument("--train-laps", type=int, default=2)
+    parser.add_argument("--seeds", type=int, default=10, help="evaluation seeds")
+    parser.add_argument("--laps", type=int, default=10, help="evaluation laps")
+    parser.add_argument("--key", type=int, default=0, help="evaluation seeds' root key")
+    args = parser.parse_args(argv)
+    names = args.terrains.split(",")
+    objectives = args.objective.split(",")
+    for name in names:
+        if name not in TERRAINS:
+            _usage_error(f"argument --terrains: unknown terrain {name!r}")
+    for objective in objectives:
+        if objective not in ("J", "band"):
+            _usage_error(f"argument --objective: {objective!r} is not J or band")
+    columns, table = [], {}
+    for name in names:
+        for objective in objectives:
+            start = time.perf_counter()
+            theta, value, x0 = search(
+                TERRAINS[name],
+                objective,
+                args.generations,
+                args.popsize,
+                args.train_seeds,
+                args.train_laps,
+                key=5,
+            )
+            rows = {
+                "start: least-squares K of the baseline": "["
+                + ", ".join(f"{v:.2f}" for v in x0)
+                + "]",
+                "K found (row-major)": "[" + ", ".join(f"{v:.2f}" for v in theta) + "]",
+            }
+            rows["search score"] = f"{value:.3f}"
+            rows.update(evaluate(TERRAINS[name], theta, args.seeds, args.laps, args.key))
+            rows["wall time [s]"] = f"{time.perf_counter() - start:.0f}"
+            column = f"{name} {TERRAINS[name]}, objective {objective}"
+            columns.append(column)
+            table[column] = rows
+    print(
+        f"CMA-ES, {args.generations} generations of {args.popsize}, {args.train_seeds} training"
+        f" seeds x {args.train_laps} laps; evaluated on {args.seeds} seeds x {args.laps} laps"
+    )
+    print("| | " + " | ".join(columns) + " |")
+    print("|---" * (len(columns) + 1) + "|")
+    for key in table[columns[0]]:
+        print(f"| {key} | " + " | ".join(table[c][key] for c in columns) + " |")
+
+
+if __name__ == "__main__":
+    main()
