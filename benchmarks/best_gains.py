@@ -12,11 +12,16 @@ population), and scores each ``K`` by
 
 * ``J``: ``J_tot``'s integrand over ``[10 s, T]`` (mean over the training seeds);
 * ``band``: the largest distance to the track over ``[10 s, T]`` (worst training seed),
-  plus 0.01 x the ``J`` score to break ties.
+  plus 0.01 x the ``J`` score to break ties;
 
-A run whose state is not finite scores 1,000. The best ``K`` found is then evaluated
-from the scenario's own start (0.3 m off the track, at rest), the fixed ``K`` acting from
-t = 0, on other seeds and more laps, against the baseline on the same seeds. A search finds
+both plus 100 per metre that the run drives short of 90% of the training laps' length: on a
+slippery terrain a ``K`` that stands still on the track scores better on either alone than any
+that drives (seen in a first version of this script).
+
+A run whose state is not finite scores 1,000. The best ``K`` found is then evaluated from the
+same on-track start (the learned policy too takes over on the track), the fixed ``K`` acting
+from t = 0, on other seeds and more laps, against the baseline from that start on the same
+seeds. A search finds
 a good ``K``, not provably the best: the figures bound from below what the policy form can
 do, and a target the search misses may still be within reach of a time-varying ``K`` (the
 learner's). ``docs/learner.md`` section 7 has the measured results.
@@ -45,6 +50,7 @@ from terralearn.learn.fitness import inverse_model
 from .learner_eval import TERRAINS
 
 BAND = 0.05  # [m], the band of the control convergence time (docs/learner.md section 8)
+PROGRESS_PENALTY = 100.0  # score per metre driven short of 90% of the training laps
 
 
 class Gains(eqx.Module):
@@ -102,6 +108,7 @@ def search(terrain, objective, generations, popsize, seeds, laps, key, sigma=4.0
     scenario = on_track_start(scenario_for(terrain))
     steps = default_steps(scenario, laps, time_factor=1.0)
     no_target = jnp.asarray(1e6)
+    nominal = laps * scenario.track.length
 
     def score(theta, run_key):
         r = simulate(scenario, gain_controller(policy, theta), run_key, no_target, steps)
@@ -109,8 +116,11 @@ def search(terrain, objective, generations, popsize, seeds, laps, key, sigma=4.0
         d = jnp.abs(r.trace.distance)
         j = jnp.sum(jnp.where(window, d + jnp.abs(r.trace.speed_error), 0.0)) * scenario.dt
         far = jnp.max(jnp.where(window, d, 0.0))
-        bad = ~jnp.isfinite(j) | ~jnp.isfinite(far)
-        return jnp.where(bad, 1e3, j), jnp.where(bad, 1e3, far)
+        # the laps must be driven: standing still on the track keeps the distance at zero
+        # and costs only V_d per second of J, less than sliding off it
+        shortfall = jnp.maximum(0.9 * nominal - r.trace.travelled[-1], 0.0)
+        bad = ~jnp.isfinite(j) | ~jnp.isfinite(far) | ~jnp.isfinite(shortfall)
+        return tuple(jnp.where(bad, 1e3, x) for x in (j, far, shortfall))
 
     keys = jax.random.split(jax.random.key(key), seeds)
     batch = jax.jit(jax.vmap(lambda th: jax.vmap(lambda k: score(th, k))(keys)))
@@ -120,18 +130,22 @@ def search(terrain, objective, generations, popsize, seeds, laps, key, sigma=4.0
     es = cma.CMAEvolutionStrategy(x0, sigma, options)
     for _ in range(generations):
         candidates = es.ask()
-        j, far = (np.asarray(x) for x in batch(jnp.asarray(np.array(candidates), jnp.float32)))
+        j, far, short = (np.asarray(x) for x in batch(jnp.asarray(np.array(candidates))))
+        penalty = PROGRESS_PENALTY * short
         if objective == "J":
-            values = j.mean(axis=1)
+            values = (j + penalty).mean(axis=1)
         else:
-            values = far.max(axis=1) + 0.01 * j.mean(axis=1)
+            values = (far + penalty).max(axis=1) + 0.01 * (j + penalty).mean(axis=1)
         es.tell(candidates, values.tolist())
-    return np.asarray(es.result.xbest, np.float32), float(es.result.fbest), x0
+    theta = np.asarray(es.result.xbest, np.float32)
+    j, far, short = (np.asarray(x)[0] for x in batch(jnp.asarray(theta[None])))
+    return theta, {"J": float(j.mean()), "far": float(far.max()), "short": float(short.max())}, x0
 
 
 def evaluate(terrain, theta, seeds, laps, key):
-    """The fixed ``K`` and the baseline from the scenario's start on ``seeds`` seeds."""
-    scenario = scenario_for(terrain)
+    """The fixed ``K`` and the baseline from the on-track start on ``seeds`` seeds (the
+    learned policy too takes over on the track, after 60 s of the baseline)."""
+    scenario = on_track_start(scenario_for(terrain))
     steps = default_steps(scenario, laps)
     laps_arr = jnp.asarray(float(laps))
     keys = jax.random.split(jax.random.key(key), seeds)
@@ -206,7 +220,9 @@ def main(argv=None):
                 + "]",
                 "K found (row-major)": "[" + ", ".join(f"{v:.2f}" for v in theta) + "]",
             }
-            rows["search score"] = f"{value:.3f}"
+            rows["training runs: J (mean), max distance [m] (worst), shortfall [m] (worst)"] = (
+                f"{value['J']:.2f}, {value['far']:.3f}, {value['short']:.2f}"
+            )
             rows.update(evaluate(TERRAINS[name], theta, args.seeds, args.laps, args.key))
             rows["wall time [s]"] = f"{time.perf_counter() - start:.0f}"
             column = f"{name} {TERRAINS[name]}, objective {objective}"
