@@ -87,6 +87,8 @@ def _validate_run(args) -> None:
             raise UsageError(f"argument {flag}: must be >= 0, got {value}")
     if args.known_friction and args.controller != "ga":
         raise UsageError("argument --known-friction: only with --controller ga")
+    if args.known_friction and 0.0 in (args.mu_s, args.mu_w):
+        raise UsageError("argument --known-friction: needs mu_s, mu_w > 0 (a pinned range)")
     if args.controller != "nn":
         for flag, value in (("--network", args.network), ("--save-network", args.save_network)):
             if value is not None:

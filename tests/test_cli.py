@@ -27,6 +27,7 @@ def _run(*args):
         (["--controller", "nn", "--save-network", "/nonexistent/dir/net.eqx"], "--save-network"),
         (["--controller", "nn", "--network", "pyproject.toml"], "--network"),
         (["--controller", "baseline", "--known-friction"], "--known-friction"),
+        (["--controller", "ga", "--known-friction", "--mu-w", "0"], "--known-friction"),
     ],
 )
 def test_bad_input_is_one_line_exit_2(args, name):

@@ -46,6 +46,8 @@ def test_known_friction_pins_members_and_challengers_to_the_truth():
     assert np.max(np.abs(np.asarray(wide) / truth - 1.0)) > 0.5
 
 
-def test_pinned_width_outside_zero_one_is_refused():
+def test_pinned_refuses_a_bad_width_or_a_zero_coefficient():
     with pytest.raises(ValueError, match="width"):
         FrictionModel.pinned(0.4, 0.6, width=0.0)
+    with pytest.raises(ValueError, match="mu_s, mu_w"):
+        FrictionModel.pinned(0.0, 0.6)

@@ -60,6 +60,8 @@ class FrictionModel(eqx.Module):
         ``--known-friction`` diagnostic of ``benchmarks/learner_eval.py``)."""
         if not 0.0 < width < 1.0:
             raise ValueError(f"width: {width}; must be in (0, 1)")
+        if not (float(mu_s) > 0.0 and float(mu_w) > 0.0):
+            raise ValueError(f"mu_s, mu_w: {float(mu_s)}, {float(mu_w)}; both must be > 0")
         centre = jnp.array([mu_s, mu_w], jnp.float32)
         return cls(lower=centre * (1.0 - width), upper=centre * (1.0 + width))
 
