@@ -47,7 +47,7 @@ from terralearn.experiment.run import baseline_controller
 from terralearn.learn import GainPolicy
 from terralearn.learn.fitness import inverse_model
 
-from .learner_eval import TERRAINS
+from .learner_eval import TERRAINS, scenario_for
 
 BAND = 0.05  # [m], the band of the control convergence time (docs/learner.md section 8)
 PROGRESS_PENALTY = 100.0  # score per metre driven short of 90% of the training laps
@@ -61,12 +61,6 @@ def gain_controller(policy: GainPolicy, theta) -> PolicyController:
     """The fixed ``K = reshape(theta)`` as a closed-loop controller (``acted`` = 1)."""
     return PolicyController(
         lambda params, obs: policy.action(params.theta, obs), Gains(theta), controller_id=1
-    )
-
-
-def scenario_for(terrain: dict) -> Scenario:
-    return Scenario.paper().replace(
-        slope=math.radians(terrain["slope"]), mu_s=terrain["mu_s"], mu_w=terrain["mu_w"]
     )
 
 

@@ -61,10 +61,15 @@ def _median_max(times) -> str:
     return f"{median} ({worst})" + (f", {never} never" if never else "")
 
 
-def evaluate(name, terrain, seeds, laps, config, policy=None, key=0, known_friction=False):
-    scenario = Scenario.paper().replace(
+def scenario_for(terrain: dict) -> Scenario:
+    """The paper scenario on one of :data:`TERRAINS` (slope in degrees)."""
+    return Scenario.paper().replace(
         slope=math.radians(terrain["slope"]), mu_s=terrain["mu_s"], mu_w=terrain["mu_w"]
     )
+
+
+def evaluate(name, terrain, seeds, laps, config, policy=None, key=0, known_friction=False):
+    scenario = scenario_for(terrain)
     truth = np.array([terrain["mu_s"], terrain["mu_w"]])
     model = FrictionModel.pinned(terrain["mu_s"], terrain["mu_w"]) if known_friction else None
     learner = Learner.for_scenario(scenario, config, model=model, policy=policy)
