@@ -47,7 +47,7 @@ from terralearn.experiment.run import baseline_controller
 from terralearn.learn import GainPolicy
 from terralearn.learn.fitness import inverse_model
 
-from .learner_eval import TERRAINS, scenario_for
+from .learner_eval import POLICIES, TERRAINS, scenario_for
 
 BAND = 0.05  # [m], the band of the control convergence time (docs/learner.md section 8)
 PROGRESS_PENALTY = 100.0  # score per metre driven short of 90% of the training laps
@@ -92,13 +92,12 @@ def baseline_fit(scenario: Scenario, policy: GainPolicy, key: int, seconds=60.0)
     return np.clip(np.asarray(policy.from_matrix(K)), policy.lower, policy.upper)
 
 
-def search(terrain, objective, generations, popsize, seeds, laps, key, sigma=4.0):
-    """CMA-ES over the six gains from :func:`baseline_fit`; returns the best ``theta`` and
-    its score. Every training run lasts the nominal time of ``laps`` laps (no lap target:
+def search(terrain, objective, generations, popsize, seeds, laps, key, policy, sigma=4.0):
+    """CMA-ES over the policy's gains from :func:`baseline_fit`; returns the best ``theta``
+    and its score. Every training run lasts the nominal time of ``laps`` laps (no lap target:
     a gain vector that cuts across the track cannot end its run early)."""
     import cma
 
-    policy = GainPolicy()
     scenario = on_track_start(scenario_for(terrain))
     steps = default_steps(scenario, laps, time_factor=1.0)
     no_target = jnp.asarray(1e6)
@@ -136,14 +135,14 @@ def search(terrain, objective, generations, popsize, seeds, laps, key, sigma=4.0
     return theta, {"J": float(j.mean()), "far": float(far.max()), "short": float(short.max())}, x0
 
 
-def evaluate(terrain, theta, seeds, laps, key):
+def evaluate(terrain, theta, seeds, laps, key, policy):
     """The fixed ``K`` and the baseline from the on-track start on ``seeds`` seeds (the
     learned policy too takes over on the track, after 60 s of the baseline)."""
     scenario = on_track_start(scenario_for(terrain))
     steps = default_steps(scenario, laps)
     laps_arr = jnp.asarray(float(laps))
     keys = jax.random.split(jax.random.key(key), seeds)
-    ctrl = gain_controller(GainPolicy(), jnp.asarray(theta))
+    ctrl = gain_controller(policy, jnp.asarray(theta))
     res = jax.jit(jax.vmap(lambda k: simulate(scenario, ctrl, k, laps_arr, steps)))(keys)
     ref = jax.jit(
         jax.vmap(lambda k: simulate(scenario, baseline_controller(), k, laps_arr, steps))
@@ -179,6 +178,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--terrains", default="skid,glaze")
     parser.add_argument("--objective", default="J,band", help="J, band or both (J,band)")
+    parser.add_argument("--policy", default="paper", help="policy form: " + ", ".join(POLICIES))
     parser.add_argument("--generations", type=int, default=80)
     parser.add_argument("--popsize", type=int, default=32)
     parser.add_argument("--train-seeds", type=int, default=3)
@@ -192,6 +192,9 @@ def main(argv=None):
     for name in names:
         if name not in TERRAINS:
             _usage_error(f"argument --terrains: unknown terrain {name!r}")
+    if args.policy not in POLICIES:
+        _usage_error(f"argument --policy: {args.policy!r} is not one of " + ", ".join(POLICIES))
+    policy = POLICIES[args.policy]()
     for objective in objectives:
         if objective not in ("J", "band"):
             _usage_error(f"argument --objective: {objective!r} is not J or band")
@@ -207,6 +210,7 @@ def main(argv=None):
                 args.train_seeds,
                 args.train_laps,
                 key=5,
+                policy=policy,
             )
             rows = {
                 "start: least-squares K of the baseline": "["
@@ -217,13 +221,14 @@ def main(argv=None):
             rows["training runs: J (mean), max distance [m] (worst), shortfall [m] (worst)"] = (
                 f"{value['J']:.2f}, {value['far']:.3f}, {value['short']:.2f}"
             )
-            rows.update(evaluate(TERRAINS[name], theta, args.seeds, args.laps, args.key))
+            rows.update(evaluate(TERRAINS[name], theta, args.seeds, args.laps, args.key, policy))
             rows["wall time [s]"] = f"{time.perf_counter() - start:.0f}"
             column = f"{name} {TERRAINS[name]}, objective {objective}"
             columns.append(column)
             table[column] = rows
     print(
-        f"CMA-ES, {args.generations} generations of {args.popsize}, {args.train_seeds} training"
+        f"Policy {args.policy}; CMA-ES, {args.generations} generations of {args.popsize},"
+        f" {args.train_seeds} training"
         f" seeds x {args.train_laps} laps; evaluated on {args.seeds} seeds x {args.laps} laps"
     )
     print("| | " + " | ".join(columns) + " |")

@@ -32,9 +32,11 @@ from terralearn.experiment.convergence import control_convergence_time
 from terralearn.experiment.run import baseline_controller
 from terralearn.learn import (
     FrictionModel,
+    GainPolicy,
     Learner,
     LearnerConfig,
     SlopeFramePolicy,
+    TrackFramePolicy,
     gain_weights_for,
 )
 
@@ -50,6 +52,9 @@ TERRAINS = {
     "skid": dict(slope=30.0, mu_s=0.6, mu_w=1.0),
     "glaze": dict(slope=30.0, mu_s=0.4, mu_w=0.6),
 }
+
+# the policy forms of terralearn/learn/policies.py, by the name the scripts take
+POLICIES = {"paper": GainPolicy, "slope-frame": SlopeFramePolicy, "track-frame": TrackFramePolicy}
 
 
 def _median_max(times) -> str:
@@ -178,9 +183,7 @@ def main(argv=None):
     parser.add_argument(
         "--key", type=int, default=0, help="root PRNG key of the seeds (another set of seeds)"
     )
-    parser.add_argument(
-        "--policy", default="paper", choices=["paper", "slope-frame"], help="policy form"
-    )
+    parser.add_argument("--policy", default="paper", choices=list(POLICIES), help="policy form")
     parser.add_argument(
         "--known-friction",
         action="store_true",
@@ -194,8 +197,8 @@ def main(argv=None):
         for k, v in json.loads(args.set).items()
     }
     policy = None
-    if args.policy == "slope-frame":
-        policy = SlopeFramePolicy()
+    if args.policy != "paper":
+        policy = POLICIES[args.policy]()
         # Table 2's two penalised gains, on the same entries of the wider K
         penalised = {("phi", "dV"): 1e-7, ("omega_w", "delta"): 1e-7}
         overrides.setdefault("gain_weights", gain_weights_for(policy, penalised))

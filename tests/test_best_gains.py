@@ -23,7 +23,12 @@ def test_on_track_start_is_on_the_track_at_the_desired_speed_along_it():
 
 
 @pytest.mark.parametrize(
-    "args, name", [(["--terrains", "moon"], "--terrains"), (["--objective", "x"], "--objective")]
+    "args, name",
+    [
+        (["--terrains", "moon"], "--terrains"),
+        (["--objective", "x"], "--objective"),
+        (["--policy", "pid"], "--policy"),
+    ],
 )
 def test_bad_arguments_are_one_line_exit_2(args, name):
     proc = subprocess.run(

@@ -4,7 +4,7 @@ from . import neural
 from .fitness import control_fitness, inverse_model, window_dynamics_fitness
 from .learner import Estimates, Learner, LearnerConfig, LearnerInfo, LearnerState, OnlineLearner
 from .models import FrictionModel, ModelContext
-from .policies import GainPolicy, SlopeFramePolicy, gain_weights_for
+from .policies import GainPolicy, SlopeFramePolicy, TrackFramePolicy, gain_weights_for
 from .population import Population, PopulationState
 
 __all__ = [
@@ -20,6 +20,7 @@ __all__ = [
     "Population",
     "PopulationState",
     "SlopeFramePolicy",
+    "TrackFramePolicy",
     "control_fitness",
     "gain_weights_for",
     "inverse_model",

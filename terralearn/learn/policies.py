@@ -4,8 +4,9 @@ A policy form is data: an ``equinox.Module`` with ``features(observation) -> x``
 ``action(theta, observation) -> a``, bounds, and row/column names for printing. The
 default :class:`GainPolicy` is the paper's ``a = K [alpha, dV, delta]`` with the six
 gains of ``theta_K`` reshaped row-major into ``K`` (2 x 3, Eq. 15).
-:class:`SlopeFramePolicy` is terralearn's extension: the slope seen in the body frame as two
-more features, so that the gains can compensate a downhill pull that changes with heading.
+:class:`SlopeFramePolicy` and :class:`TrackFramePolicy` are terralearn's extensions: the
+slope's grade seen in the body frame or along the track as two more features, so that the
+gains can compensate a downhill pull that changes with heading or with the place on the track.
 
 A policy with ``G`` gains needs ``LearnerConfig.gain_weights`` of ``G`` entries (``w_K``);
 :func:`gain_weights_for` builds them from the names of the penalised entries.
@@ -99,6 +100,45 @@ class SlopeFramePolicy(GainPolicy):
                 observation.slope,
                 grade * jnp.sin(psi),
                 grade * jnp.cos(psi),
+            ]
+        )
+
+
+class TrackFramePolicy(SlopeFramePolicy):
+    """``a = K x`` with ``x = [alpha, dV, delta, sin(delta) sin(theta), sin(delta) cos(theta)]``,
+    ``theta`` the track's tangent angle at the point nearest the centre of mass, and ``K``
+    2 x 5 (terralearn's extension, ``docs/learner.md`` section 5).
+
+    The last two features are the slope's grade along the track and across it: gravity pulls
+    the rover back along the track by ``m g sin(delta) sin(theta)`` and off it, to the right
+    of the direction of travel, by ``m g sin(delta) cos(theta)``. Where the wheels cannot hold
+    that sideways pull the rover must crab, its nose up the slope by an angle that depends on
+    the direction of travel, not on the heading it already holds (which
+    :class:`SlopeFramePolicy`'s features follow, crab included): these features give the
+    gains a feed-forward of the track's direction only.
+    """
+
+    columns: tuple[str, ...] = eqx.field(
+        static=True,
+        default=(
+            "alpha [rad]",
+            "dV [m/s]",
+            "delta [rad]",
+            "sin(delta) sin(theta) [-]",
+            "sin(delta) cos(theta) [-]",
+        ),
+    )
+
+    def features(self, observation: Observation) -> Float[Array, "5"]:
+        theta = observation.state[4] + observation.heading_error
+        grade = jnp.sin(observation.slope)
+        return jnp.stack(
+            [
+                observation.alpha,
+                observation.speed_error,
+                observation.slope,
+                grade * jnp.sin(theta),
+                grade * jnp.cos(theta),
             ]
         )
 

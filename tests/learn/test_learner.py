@@ -278,6 +278,30 @@ def test_a_user_policy_form_plugs_in_and_its_features_are_the_slope_in_the_body_
     assert "sin(delta) cos(psi) [-]" in learner.model_equations(result.controller_state)
 
 
+def test_the_track_frame_features_are_the_grade_along_and_across_the_track_whatever_the_heading():
+    from terralearn.control import observe
+    from terralearn.learn import TrackFramePolicy
+    from terralearn.tracks import nearest, point_at
+
+    scenario = Scenario.paper()
+    policy = TrackFramePolicy()
+    grade = math.sin(float(scenario.terrain.slope))
+    p = np.asarray(point_at(scenario.track, 2.0)[0])
+    tangent = np.asarray(nearest(scenario.track, jnp.asarray(p)).tangent)
+    theta = math.atan2(tangent[1], tangent[0])
+    rows = []
+    for psi in (theta, theta + 0.7, theta - 1.2):  # crabbing either way, same place
+        state = jnp.array([p[0], p[1], 0.1, 0.0, psi, 0.0])
+        obs = observe(scenario.track, state, 0.5, 0.3, scenario.terrain.slope, 0.1)
+        rows.append(np.asarray(policy.features(obs)))
+    # gravity's in-plane pull (0, -g sin delta): back along the tangent by grade sin(theta),
+    # and off the track to the right of travel by grade cos(theta)
+    for x in rows:
+        assert x[3] == pytest.approx(grade * math.sin(theta), abs=1e-5)
+        assert x[4] == pytest.approx(grade * math.cos(theta), abs=1e-5)
+    assert abs(rows[1][0] - rows[0][0]) > 0.3  # alpha follows the heading, the grade does not
+
+
 def test_the_baseline_row_of_the_control_rollouts_drives_the_model_with_eq_11():
     from terralearn.control import baseline_policy, observe
     from terralearn.learn import fitness as fit
