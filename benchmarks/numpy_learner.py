@@ -311,11 +311,6 @@ class NumpyLearner:
         else:
             finite = True
         keep = c.evidence_forgetting
-        old_info = np.trace(self.information, axis1=1, axis2=2)
-        excitation = np.clip(np.sum(J * J, axis=1) / np.maximum((1 - keep) * old_info, 1e-30), 0, 1)
-        gate = 1.0 - (1.0 - keep) * np.maximum(excitation, c.evidence_unexcited_rate)
-        self.information = gate[:, None, None] * self.information + np.einsum("cd,ce->cde", J, J)
-        self.gradient = gate[:, None] * self.gradient + J * (J @ best - r0)[:, None]
         self.residual_ss = keep * self.residual_ss + r0**2
         self.residual_count = keep * self.residual_count + float(finite)
         self.residual_lag = keep * self.residual_lag + r0 * self.residual_prev
@@ -325,16 +320,21 @@ class NumpyLearner:
         )
         rho = np.clip(self.residual_lag / np.maximum(self.residual_ss, 1e-30), 0.0, 0.95)
         variance = variance * (1 + rho) / (1 - rho)
+        # the step's evidence whitened with the variance of its own time
+        whiten = 1 / np.sqrt(variance) if self.residual_count >= 5 else np.zeros(3)
+        J, r0w = J * whiten[:, None], r0 * whiten
+        old_info = np.trace(self.information, axis1=1, axis2=2)
+        excitation = np.clip(np.sum(J * J, axis=1) / np.maximum((1 - keep) * old_info, 1e-30), 0, 1)
+        gate = 1.0 - (1.0 - keep) * np.maximum(excitation, c.evidence_unexcited_rate)
+        self.information = gate[:, None, None] * self.information + np.einsum("cd,ce->cde", J, J)
+        self.gradient = gate[:, None] * self.gradient + J * (J @ best - r0w)[:, None]
         span = self.upper_d - self.lower_d
-        A = np.sum(self.information / variance[:, None, None], axis=0) + np.diag(1 / span**2)
-        b = (
-            np.sum(self.gradient / variance[:, None], axis=0)
-            + (self.upper_d + self.lower_d) / 2 / span**2
-        )
+        A = np.sum(self.information, axis=0) + np.diag(1 / span**2)
+        b = np.sum(self.gradient, axis=0) + (self.upper_d + self.lower_d) / 2 / span**2
         cov = np.linalg.inv(A)
         theta = cov @ b
         # robust (sandwich) covariance: scores at the updated estimate, exponential kernel
-        score = J * (r0 + J @ (theta - best))[:, None]
+        score = J * (r0w + J @ (theta - best))[:, None]
         past = c.score_correlation * gate[:, None] * self.score_trail
         self.score_products = (
             np.einsum("c,e->ce", gate, gate)[:, None, :, None] * self.score_products
@@ -343,7 +343,7 @@ class NumpyLearner:
             + np.einsum("cd,ef->cdef", past, score)
         )
         self.score_trail = score + past
-        meat = np.einsum("cdef,c,e->df", self.score_products, 1 / variance, 1 / variance)
+        meat = np.einsum("cdef->df", self.score_products)
         robust = np.diag(cov @ meat @ cov)
         # every step located (the paper configuration has no range test): Student's t with
         # the forgotten count of steps, less one, as degrees of freedom

@@ -306,6 +306,10 @@ class LearnerInfo(eqx.Module):
     located: Bool[Array, " D"]  # the range test: this step's information on each counted
 
 
+#: transitions in the residual statistics before a step's evidence is whitened and counted
+MIN_WHITENING_RESIDUALS = 5.0
+
+
 def _strong(leaf):
     return jax.lax.convert_element_type(leaf, leaf.dtype) if eqx.is_array(leaf) else leaf
 
@@ -360,15 +364,12 @@ def accumulate_scores(products, trail, score, gate, correlation):
     return products, score + past
 
 
-def robust_variance(cov, products, variance):
+def robust_variance(cov, products):
     """Diagonal of the sandwich ``A^-1 M A^-1``: ``cov`` = ``A^-1`` ``(D, D)``, ``M`` =
-    ``sum_{c, c'} products_{c c'} / (v_c v_c')`` with the per-component residual variances
-    ``v`` that whiten the information (written out over the few components: no library
-    reductions in the hot path)."""
+    ``sum_{c, c'} products_{c c'}``, the products of the whitened scores (written out over
+    the few components: no library reductions in the hot path)."""
     C, D = products.shape[0], products.shape[1]
-    meat = sum(
-        products[i, :, j, :] / (variance[i] * variance[j]) for i in range(C) for j in range(C)
-    )
+    meat = sum(products[i, :, j, :] for i in range(C) for j in range(C))
     return jnp.stack(
         [
             sum(cov[d, i] * meat[i, j] * cov[j, d] for i in range(D) for j in range(D))
@@ -611,16 +612,14 @@ class Learner(eqx.Module):
             return variance
         return variance * correlation_inflation(state.residual_lag, state.residual_ss)
 
-    def _information(self, state: LearnerState, variance):
-        return jnp.sum(state.information / variance[:, None, None], axis=0)
-
-    def _system(self, information, gradient, variance):
-        """Normal equations of accumulated evidence with the weak prior: ``(A, b)``."""
+    def _system(self, information, gradient):
+        """Normal equations of the accumulated evidence (whitened per component when each
+        step was added) with the weak prior: ``(A, b)``."""
         span = self.model.upper - self.model.lower
         prior_precision = 1.0 / span**2
         prior_mean = 0.5 * (self.model.upper + self.model.lower)
-        A = jnp.sum(information / variance[:, None, None], axis=0) + jnp.diag(prior_precision)
-        b = jnp.sum(gradient / variance[:, None], axis=0) + prior_precision * prior_mean
+        A = jnp.sum(information, axis=0) + jnp.diag(prior_precision)
+        b = jnp.sum(gradient, axis=0) + prior_precision * prior_mean
         return A, b
 
     def estimates(self, state: LearnerState) -> Estimates:
@@ -639,13 +638,12 @@ class Learner(eqx.Module):
         Gauss-Newton solution lies outside the bounds its curvature means nothing, and the
         interval is the whole bound range."""
         D = self.model.lower.shape[0]
-        variance = self._residual_variance(state)
-        A, b = self._system(state.information, state.gradient, variance)
+        A, b = self._system(state.information, state.gradient)
         evidence = jnp.clip(fit.spd_inverse(A) @ b, self.model.lower, self.model.upper)
-        A, b = self._system(state.located_information, state.located_gradient, variance)
+        A, b = self._system(state.located_information, state.located_gradient)
         cov = fit.spd_inverse(A)
         theta = cov @ b
-        robust_var = robust_variance(cov, state.located_products, variance)
+        robust_var = robust_variance(cov, state.located_products)
         std = jnp.sqrt(jnp.maximum(jnp.maximum(jnp.diagonal(cov), robust_var), 0.0))
         half = t_quantile(state.located_count - 1.0) * std
         scale = jnp.maximum(jnp.abs(theta), 1e-3)
@@ -749,8 +747,8 @@ class Learner(eqx.Module):
         # velocities (each the best model's prediction at its step)
         chain_starts = history.at[:, jnp.array([2, 3, 5])].set(velocities)
         variance = self._residual_variance(state)
-        prior = self.estimates(state)
-        information_prior = self._information(state, variance)
+        prior_center = self.estimates(state).evidence
+        information_prior = jnp.sum(state.information, axis=0)
 
         def two_leg(thetas, n_members, extra, single=None):
             """Chained predictions for ``n_members`` members on the window and ``extra``
@@ -816,7 +814,7 @@ class Learner(eqx.Module):
             window = jax.vmap(fit.window_dynamics_fitness, (0, None, None, None))(
                 window_predictions, targets[-W:], transition_valid[-W:], 1.0 / variance
             ) * jnp.maximum(jnp.sum(transition_valid[-W:]), 1)
-            delta = members - prior.evidence
+            delta = members - prior_center
             # delta_p^T I delta_p as a sum of D^2 products (a dot here becomes a library
             # call on the CPU, slower than the fused loop at this size)
             quadratic = sum(
@@ -993,7 +991,16 @@ class Learner(eqx.Module):
             state,
             (residual_ss, residual_count, residual_lag),
         )
+        # each step's evidence is whitened with the residual variance of its own time, so
+        # that a later change of the variance (smaller residuals once the learned policy
+        # drives smoothly) does not re-weight evidence gathered under other residuals
+        # (docs/learner.md section 4); none until the variance rests on a few transitions
         variance_now = self._residual_variance(updated)
+        whiten = jnp.where(
+            residual_count >= MIN_WHITENING_RESIDUALS, 1.0 / jnp.sqrt(variance_now), 0.0
+        )
+        J_white = J * whiten[:, None]
+        r0_white = r0 * whiten
 
         def accumulate(information, gradient, products, trail, J_used, discard):
             """The evidence with this step's (possibly masked) Jacobian: information and
@@ -1009,17 +1016,22 @@ class Learner(eqx.Module):
             information = gate[:, None, None] * information + jnp.einsum(
                 "cd,ce->cde", J_used, J_used
             )
-            gradient = gate[:, None] * gradient + J_used * (J_used @ lin_center - r0)[:, None]
-            A_now, b_now = self._system(information, gradient, variance_now)
+            gradient = gate[:, None] * gradient + J_used * (J_used @ lin_center - r0_white)[:, None]
+            A_now, b_now = self._system(information, gradient)
             theta_now = fit.spd_inverse(A_now) @ b_now
-            e = r0 + sum(J[:, d] * (theta_now[d] - lin_center[d]) for d in range(D))
+            e = r0_white + sum(J_white[:, d] * (theta_now[d] - lin_center[d]) for d in range(D))
             products, trail = accumulate_scores(
                 products, trail, J_used * e[:, None], gate, c.score_correlation
             )
             return information, gradient, products, trail, gate
 
         information, gradient, score_products, score_trail, gate = accumulate(
-            state.information, state.gradient, state.score_products, state.score_trail, J, conflict
+            state.information,
+            state.gradient,
+            state.score_products,
+            state.score_trail,
+            J_white,
+            conflict,
         )
         if c.range_test:
             # kept through a conflict: a step is located only where its linearisation point
@@ -1030,7 +1042,7 @@ class Learner(eqx.Module):
                 state.located_gradient,
                 state.located_products,
                 state.located_trail,
-                jnp.where(located[None, :], J, 0.0),
+                jnp.where(located[None, :], J_white, 0.0),
                 jnp.zeros((), bool),
             )
         else:  # every step located: the same evidence

@@ -56,14 +56,15 @@ def test_robust_variance_matches_monte_carlo_under_heteroskedastic_noise():
     J = jnp.asarray(-X)[:, None, :]  # (n, C=1, D)
 
     def robust(residual_k, variance):
-        scores = J * jnp.asarray(residual_k)[:, None, None]
+        # whitened as the learner accumulates them: J e / v (J / sqrt(v) times e / sqrt(v))
+        scores = J * jnp.asarray(residual_k)[:, None, None] / variance
 
         def body(carry, score):
             return accumulate_scores(*carry, score, jnp.ones(1), 0.0), None
 
         (products, _), _ = jax.lax.scan(body, (jnp.zeros((1, 2, 1, 2)), jnp.zeros((1, 2))), scores)
         cov = spd_inverse(jnp.asarray(XtX) / variance)
-        return robust_variance(cov, products, variance[None]), jnp.diagonal(cov)
+        return robust_variance(cov, products), jnp.diagonal(cov)
 
     robust_var, model_var = jax.vmap(robust)(
         jnp.asarray(residual, jnp.float32), jnp.asarray(v, jnp.float32)
@@ -84,9 +85,10 @@ class _Planted(Learner):
     def init(self, key, observation):
         state = super().init(key, observation)
         theta = jnp.array(self.THETA)
-        variance = 1e-6  # ~1 mm residuals in x
+        # whitened, as the learner accumulates it (residuals of ~1 mm in x: the residual
+        # statistics below say so)
         precision = jnp.diag(1.0 / jnp.array(self.STD) ** 2)
-        information = jnp.zeros((3, 2, 2)).at[0].set(precision * variance)
+        information = jnp.zeros((3, 2, 2)).at[0].set(precision)
         members = jnp.broadcast_to(theta, state.dynamics.members.shape)
         return eqx.tree_at(
             lambda s: (
@@ -147,10 +149,14 @@ def test_evidence_the_data_contradict_is_discarded(conflict_ratio):
 @pytest.mark.parametrize("challengers", [16, 0])
 def test_a_model_propped_up_by_its_own_velocities_is_replaced(challengers):
     # The stored velocities are the GA's best's own predictions; with mu_s = 0.65, mu_w = 2
-    # they make the wrong model fit the window, and the window conflict test alone does not
-    # get out (it fires, the velocities stay). Challengers carrying their own velocities do
-    # (the fixed ones and those on the lines through the best; the case without turns both off).
+    # they make the wrong model fit the window. Challengers carrying their own velocities get
+    # out (the fixed ones and those on the lines through the best). Without them and without
+    # the conflict tests (conflict_ratio 0 turns off both the window's and the challengers'),
+    # the trap holds. (Since the evidence keeps the weights of its own time, the window
+    # conflict test alone also gets out of this planted trap, by discarding the evidence:
+    # docs/learner.md section 4.)
     scenario = Scenario.paper()
+    off = {} if challengers else {"conflict_ratio": 0.0}
     mu_w, escapes = _run_planted(
         _PlantedSlide,
         scenario,
@@ -159,6 +165,7 @@ def test_a_model_propped_up_by_its_own_velocities_is_replaced(challengers):
         "velocity_reset",
         challengers=challengers,
         line_challengers=15 if challengers else 0,
+        **off,
     )
     if challengers:
         assert escapes >= 1
@@ -217,20 +224,20 @@ def test_t_quantile_is_students():
     assert float(t_quantile(jnp.asarray(0.5))) == np.inf
 
 
-@pytest.mark.parametrize("range_test", [True, False])
-def test_a_sticking_coefficient_is_not_claimed(range_test):
+def test_a_sticking_coefficient_is_not_claimed():
     # Slick terrain (15 deg, mu_s = 2, mu_w = 0.4), seed 7 of benchmarks.learner_eval: the
     # rover's lateral contacts slip on a few control periods in 120 s, so the drive bounds
-    # mu_s from below and little more. The model slides sideways wherever its mu_s is below what the
-    # drive needs, and the one-sided curvature there made a narrow interval at that
-    # threshold (0.51-1.24 against the true 2 here); the range test keeps those steps out of
-    # what is reported, and mu_w, which the baseline's wheel-rate jumps locate, stays found.
-    # (Without the line challengers, which lead the GA down to mu_s near 2 on this drive and
-    # change the drive with it: this test is about the hinge's curvature alone.)
+    # mu_s from below and little more. The model slides sideways wherever its mu_s is below
+    # what the drive needs, and the one-sided curvature there can make a narrow interval at
+    # that threshold (0.51-1.24 against the true 2 on this drive, before the evidence kept
+    # the weights of its own time; [0, 6.9] without the range test since); the range test
+    # keeps those steps out of what is reported, and mu_w, which the baseline's wheel-rate
+    # jumps locate, stays found. (Without the line challengers, which lead the GA down to
+    # mu_s near 2 on this drive and change the drive with it: this test is about the
+    # hinge's curvature alone.)
     scenario = Scenario.paper().replace(slope=math.radians(15.0), mu_s=2.0, mu_w=0.4)
     learner = Learner.for_scenario(
-        scenario,
-        dataclasses.replace(LearnerConfig(), range_test=range_test, line_challengers=0),
+        scenario, dataclasses.replace(LearnerConfig(), line_challengers=0)
     )
     key = jax.random.split(jax.random.key(0), 10)[7]
     trace = simulate(scenario, learner, key, jnp.asarray(100.0), 600).trace
@@ -238,10 +245,29 @@ def test_a_sticking_coefficient_is_not_claimed(range_test):
     low, high = np.asarray(est.low[-1]), np.asarray(est.high[-1])
     slid = np.asarray(trace.slipping)[:, [1, 3]].any(axis=1).sum()
     assert slid <= 10
-    if range_test:
-        assert low[0] <= 2.0 <= high[0]
-        assert not bool(est.identifiable[-1, 0])
-        assert float(est.value[-1, 1]) == pytest.approx(0.4, rel=0.05)
-        assert bool(est.identifiable[-1, 1])
-    else:
-        assert not low[0] <= 2.0 <= high[0]
+    assert low[0] <= 2.0 <= high[0]
+    assert not bool(est.identifiable[-1, 0])
+    assert float(est.value[-1, 1]) == pytest.approx(0.4, rel=0.05)
+    assert bool(est.identifiable[-1, 1])
+
+
+def test_the_evidence_keeps_the_weights_of_its_own_time():
+    # Once the learned policy drives smoothly the residuals shrink, and with them the
+    # residual variance estimate (on a sliding seed the heading's fell 400-fold within two
+    # minutes without a located step). The evidence gathered before must keep the weights
+    # of the residuals it came with: a later change of the residual statistics moves
+    # neither the reported estimate nor its interval.
+    scenario = Scenario.paper()
+    learner = Learner.for_scenario(scenario)
+    result = simulate(scenario, learner, jax.random.key(2), jnp.asarray(100.0), 150)
+    state = result.controller_state
+    before = learner.estimates(state)
+    assert bool(np.asarray(before.identifiable)[1])  # mu_w, from the baseline's first 30 s
+    quieter = eqx.tree_at(
+        lambda s: s.residual_ss, state, state.residual_ss * jnp.array([1.0, 0.5, 1e-3])
+    )
+    after = learner.estimates(quieter)
+    for field in ("value", "low", "high", "evidence"):
+        np.testing.assert_array_equal(
+            np.asarray(getattr(after, field)), np.asarray(getattr(before, field))
+        )
