@@ -21,6 +21,9 @@ from jaxtyping import Array, Float
 
 from ..control import Observation
 
+#: the paper's features (Eq. 16), the first columns of every form here
+_PAPER_FEATURES = ("alpha [rad]", "dV [m/s]", "delta [rad]")
+
 
 class GainPolicy(eqx.Module):
     """``a = K x`` with ``x = [alpha, dV, delta]`` and ``K = reshape(theta_K, (2, 3))``.
@@ -33,9 +36,7 @@ class GainPolicy(eqx.Module):
     lower: Float[Array, "6"] = eqx.field(default_factory=lambda: jnp.full((6,), -20.0))
     upper: Float[Array, "6"] = eqx.field(default_factory=lambda: jnp.full((6,), 20.0))
     rows: tuple[str, ...] = eqx.field(static=True, default=("phi [rad]", "omega_w [rad/s]"))
-    columns: tuple[str, ...] = eqx.field(
-        static=True, default=("alpha [rad]", "dV [m/s]", "delta [rad]")
-    )
+    columns: tuple[str, ...] = eqx.field(static=True, default=_PAPER_FEATURES)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -81,25 +82,23 @@ class SlopeFramePolicy(GainPolicy):
     upper: Float[Array, "10"] = eqx.field(default_factory=lambda: jnp.full((10,), 20.0))
     columns: tuple[str, ...] = eqx.field(
         static=True,
-        default=(
-            "alpha [rad]",
-            "dV [m/s]",
-            "delta [rad]",
-            "sin(delta) sin(psi) [-]",
-            "sin(delta) cos(psi) [-]",
-        ),
+        default=(*_PAPER_FEATURES, "sin(delta) sin(psi) [-]", "sin(delta) cos(psi) [-]"),
     )
 
+    def frame_angle(self, observation: Observation):
+        """The angle whose axes the grade is seen along: the heading ``psi``."""
+        return observation.state[4]
+
     def features(self, observation: Observation) -> Float[Array, "5"]:
-        psi = observation.state[4]
+        angle = self.frame_angle(observation)
         grade = jnp.sin(observation.slope)
         return jnp.stack(
             [
                 observation.alpha,
                 observation.speed_error,
                 observation.slope,
-                grade * jnp.sin(psi),
-                grade * jnp.cos(psi),
+                grade * jnp.sin(angle),
+                grade * jnp.cos(angle),
             ]
         )
 
@@ -120,27 +119,12 @@ class TrackFramePolicy(SlopeFramePolicy):
 
     columns: tuple[str, ...] = eqx.field(
         static=True,
-        default=(
-            "alpha [rad]",
-            "dV [m/s]",
-            "delta [rad]",
-            "sin(delta) sin(theta) [-]",
-            "sin(delta) cos(theta) [-]",
-        ),
+        default=(*_PAPER_FEATURES, "sin(delta) sin(theta) [-]", "sin(delta) cos(theta) [-]"),
     )
 
-    def features(self, observation: Observation) -> Float[Array, "5"]:
-        theta = observation.state[4] + observation.heading_error
-        grade = jnp.sin(observation.slope)
-        return jnp.stack(
-            [
-                observation.alpha,
-                observation.speed_error,
-                observation.slope,
-                grade * jnp.sin(theta),
-                grade * jnp.cos(theta),
-            ]
-        )
+    def frame_angle(self, observation: Observation):
+        """The track's tangent angle ``theta`` (heading plus the heading error)."""
+        return observation.state[4] + observation.heading_error
 
 
 def gain_weights_for(policy: GainPolicy, weights: dict[tuple[str, str], float]):
