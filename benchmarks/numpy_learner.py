@@ -321,7 +321,8 @@ class NumpyLearner:
         rho = np.clip(self.residual_lag / np.maximum(self.residual_ss, 1e-30), 0.0, 0.95)
         variance = variance * (1 + rho) / (1 - rho)
         # the step's evidence whitened with the variance of its own time
-        whiten = 1 / np.sqrt(variance) if self.residual_count >= 5 else np.zeros(3)
+        counted = self.residual_count >= 5
+        whiten = 1 / np.sqrt(variance) if counted else np.zeros(3)
         J, r0w = J * whiten[:, None], r0 * whiten
         old_info = np.trace(self.information, axis1=1, axis2=2)
         excitation = np.clip(np.sum(J * J, axis=1) / np.maximum((1 - keep) * old_info, 1e-30), 0, 1)
@@ -347,7 +348,7 @@ class NumpyLearner:
         robust = np.diag(cov @ meat @ cov)
         # every step located (the paper configuration has no range test): Student's t with
         # the forgotten count of steps, less one, as degrees of freedom
-        self.located_count = np.max(gate) * self.located_count + float(finite)
+        self.located_count = np.max(gate) * self.located_count + float(finite and counted)
         dof = self.located_count - 1.0
         quantile = np.inf if dof < 1 else (1.96 if dof >= 65 else t_dist.ppf(0.975, np.floor(dof)))
         half = quantile * np.sqrt(np.maximum(np.maximum(np.diag(cov), robust), 0))

@@ -996,9 +996,8 @@ class Learner(eqx.Module):
         # drives smoothly) does not re-weight evidence gathered under other residuals
         # (docs/learner.md section 4); none until the variance rests on a few transitions
         variance_now = self._residual_variance(updated)
-        whiten = jnp.where(
-            residual_count >= MIN_WHITENING_RESIDUALS, 1.0 / jnp.sqrt(variance_now), 0.0
-        )
+        counted = residual_count >= MIN_WHITENING_RESIDUALS
+        whiten = jnp.where(counted, 1.0 / jnp.sqrt(variance_now), 0.0)
         J_white = J * whiten[:, None]
         r0_white = r0 * whiten
 
@@ -1047,8 +1046,9 @@ class Learner(eqx.Module):
             )
         else:  # every step located: the same evidence
             located_evidence = (information, gradient, score_products, score_trail, gate)
+        # a step counts towards the interval's degrees of freedom only if it added evidence
         located_count = jnp.max(located_evidence[-1]) * state.located_count + (
-            located & finite
+            located & finite & counted
         ).astype(float)
         located_evidence = located_evidence[:-1]
         updated = eqx.tree_at(
