@@ -1,14 +1,15 @@
-"""The best fixed gain matrix in hindsight: what the paper's policy form can do on a terrain.
+"""The best fixed gain matrix in hindsight: what a policy form can do on a terrain.
 
-Run: ``python -m benchmarks.best_gains [--terrains skid,glaze] [--objective J|band]``.
+Run: ``python -m benchmarks.best_gains [--terrains skid,glaze] [--objective J|band]
+[--policy paper|slope-frame|track-frame]``.
 
-The learner's control population searches ``a = K [alpha, dV, delta]`` (Eq. 16) with 1 s
-rollouts of a learned model. This script asks what the policy form itself allows: CMA-ES
-(pycma) searches the six gains, within the policy's bounds, on closed loops of the true
-simulator (noise and estimator as in every run; the policy drives from an on-track start at
-the desired speed, from t = 0, for the nominal time of the training laps), starting from the
-least-squares ``K`` of the baseline's own actions (Eqs. 8-10, as the learner seeds its
-population), and scores each ``K`` by
+The learner's control population searches ``a = K x`` (Eq. 16's ``x = [alpha, dV, delta]``
+for the paper's form) with 1 s rollouts of a learned model. This script asks what the policy
+form itself allows: CMA-ES (pycma) searches its gains, within the policy's bounds, on
+closed loops of the true simulator (noise and estimator as in every run; the policy drives
+from an on-track start at the desired speed, from t = 0, for the nominal time of the training
+laps), starting from the least-squares ``K`` of the baseline's own actions (Eqs. 8-10, as
+the learner seeds its population), and scores each ``K`` by
 
 * ``J``: ``J_tot``'s integrand over ``[10 s, T]`` (mean over the training seeds);
 * ``band``: the largest distance to the track over ``[10 s, T]`` (worst training seed),
@@ -117,9 +118,9 @@ def search(terrain, objective, generations, popsize, seeds, laps, key, policy, s
 
     keys = jax.random.split(jax.random.key(key), seeds)
     batch = jax.jit(jax.vmap(lambda th: jax.vmap(lambda k: score(th, k))(keys)))
-    lower, upper = (float(policy.lower[0]), float(policy.upper[0]))
+    bounds = [np.asarray(policy.lower).tolist(), np.asarray(policy.upper).tolist()]
     x0 = baseline_fit(scenario_for(terrain), policy, key)
-    options = {"bounds": [lower, upper], "popsize": popsize, "seed": key + 1, "verbose": -9}
+    options = {"bounds": bounds, "popsize": popsize, "seed": key + 1, "verbose": -9}
     es = cma.CMAEvolutionStrategy(x0, sigma, options)
     for _ in range(generations):
         candidates = es.ask()

@@ -624,8 +624,9 @@ class Learner(eqx.Module):
 
     def estimates(self, state: LearnerState) -> Estimates:
         """Coefficient estimates from the accumulated one-step prediction errors
-        (Gauss-Newton information with per-component residual variances, a weak prior of
-        one bound range) and the GA's best member where the data do not identify them.
+        (Gauss-Newton information, each step whitened with the per-component residual
+        variances of its own time, and a weak prior of one bound range) and the GA's best
+        member where the data do not identify them.
 
         What is reported (value, interval, identifiability) comes from the located
         information, the steps that passed the range test; ``evidence`` is the solution
