@@ -131,10 +131,13 @@ class LearnerConfig(eqx.Module):
         0 disables.
     line_ratio : the line challenger with the lowest smoothed error is the generation's new
         dynamics member, in place of the uniformly random one, while its error is under this
-        fraction of the GA best's (0.8). Near a sticking threshold the error falls steeply
+        fraction of the GA best's (0.9). Near a sticking threshold the error falls steeply
         from one level of the ladder to the next, so the levels next to the truth are
         better than the best without being ``conflict_ratio`` times better: injected, the GA
-        refines them where a trap would never spring.
+        refines them where a trap would never spring. Where two coefficients are coupled
+        (every model that sticks where the rover slides is about equally wrong), the level
+        that leads out of the plateau beats the best by only 5-10% (docs/learner.md
+        section 4).
     neighbour_challengers : window fitness only: 2 (3^D - 1) more challengers, the GA
         best's joint neighbours at factors ``2^(+-1/2)`` and ``2^(+-1/8)`` (and 1) from the
         lower bound in every coefficient, the same candidates for the nudge as the lines': a
@@ -203,7 +206,7 @@ class LearnerConfig(eqx.Module):
     conflict_ratio: float = 0.25
     challengers: int = eqx.field(static=True, default=16)
     line_challengers: int = eqx.field(static=True, default=15)
-    line_ratio: float = 0.8
+    line_ratio: float = 0.9
     neighbour_challengers: bool = eqx.field(static=True, default=True)
     range_test: bool = eqx.field(static=True, default=True)
     range_factor: float = 2.0
@@ -918,8 +921,13 @@ class Learner(eqx.Module):
             # about at first, and its chain with it) and the test runs after two
             warmup = int(round(c.smoothing_time / float(ctx.dt)))
             old_error = jnp.where(state.steps == warmup, jnp.inf, state.chain_error)
+            # a step scores the chains only once the whitening variance rests on a few
+            # residuals: just after an evidence reset it rests on one or two, and one
+            # step's error whitened by it (10^4-10^5 times the usual) would swamp the
+            # smoothed errors of every chain alike for a minute (docs/learner.md section 4)
+            scored = chain_ok & (state.residual_count >= MIN_WHITENING_RESIDUALS)
             chain_error = jnp.where(
-                chain_ok,
+                scored,
                 jnp.where(
                     jnp.isfinite(old_error),
                     old_error + beta_chain * (chain_now - old_error),

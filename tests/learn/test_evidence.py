@@ -226,7 +226,7 @@ def test_t_quantile_is_students():
 
 def test_a_sticking_coefficient_is_not_claimed():
     # Slick terrain (15 deg, mu_s = 2, mu_w = 0.4), seed 7 of benchmarks.learner_eval: the
-    # rover's lateral contacts slip on a few control periods in 120 s, so the drive bounds
+    # rover's lateral contacts slip on few control periods in 120 s, so the drive bounds
     # mu_s from below and little more. The model slides sideways wherever its mu_s is below
     # what the drive needs, and the one-sided curvature there can make a narrow interval at
     # that threshold (0.51-1.24 against the true 2 on this drive, before the evidence kept
@@ -234,7 +234,9 @@ def test_a_sticking_coefficient_is_not_claimed():
     # keeps those steps out of what is reported, and mu_w, which the baseline's wheel-rate
     # jumps locate, stays found. (Without the line challengers, which lead the GA down to
     # mu_s near 2 on this drive and change the drive with it: this test is about the
-    # hinge's curvature alone.)
+    # hinge's curvature alone.) The loop is closed, so how often the rover slides depends on
+    # the learner: 22 of the 600 periods at the chains' scoring guard of 2026-12-17, at most 10
+    # before; the premise is that slides stay rare (under 5% of the periods).
     scenario = Scenario.paper().replace(slope=math.radians(15.0), mu_s=2.0, mu_w=0.4)
     learner = Learner.for_scenario(
         scenario, dataclasses.replace(LearnerConfig(), line_challengers=0)
@@ -244,7 +246,7 @@ def test_a_sticking_coefficient_is_not_claimed():
     est = trace.controller.estimates
     low, high = np.asarray(est.low[-1]), np.asarray(est.high[-1])
     slid = np.asarray(trace.slipping)[:, [1, 3]].any(axis=1).sum()
-    assert slid <= 10
+    assert slid < 0.05 * 600
     assert low[0] <= 2.0 <= high[0]
     assert not bool(est.identifiable[-1, 0])
     assert float(est.value[-1, 1]) == pytest.approx(0.4, rel=0.05)
@@ -271,3 +273,38 @@ def test_the_evidence_keeps_the_weights_of_its_own_time():
         np.testing.assert_array_equal(
             np.asarray(getattr(after, field)), np.asarray(getattr(before, field))
         )
+
+
+def test_the_chains_are_scored_only_on_settled_residual_statistics():
+    # Just after an evidence reset the residual statistics rest on one transition, and the
+    # chains' errors whitened by that variance are 10^4-10^5 times the usual for every chain
+    # alike: one such step swamped the 5 s smoothing of all of them for half a minute on a
+    # glaze seed (docs/learner.md section 4). Such a step carries the chains' velocities on
+    # but leaves their smoothed errors as they were; with settled statistics it scores them.
+    from terralearn.experiment.run import baseline_controller
+    from terralearn.learn import OnlineLearner
+
+    scenario = Scenario.paper().replace(slope=math.radians(30.0), mu_s=0.4, mu_w=0.6)
+    drive = simulate(scenario, baseline_controller(), jax.random.key(1), jnp.asarray(1.0), 62)
+    measurements = np.asarray(drive.trace.measurement)
+    online = OnlineLearner(learner=Learner.for_scenario(scenario), scenario=scenario)
+    step = online.compiled_step()
+    state = online.init(jax.random.key(0), measurements[0])
+    for k in range(61):
+        state, _, _ = step(state, measurements[k], np.float32(0.2 * k))
+    est, settled = state
+    assert float(settled.residual_count) >= 5.0 and bool(np.isfinite(settled.chain_error).all())
+    fresh = eqx.tree_at(
+        lambda s: (s.residual_ss, s.residual_count),
+        settled,
+        (settled.residual_ss / settled.residual_count, jnp.ones_like(settled.residual_count)),
+    )
+    time = np.float32(0.2 * 61)
+    (_, scored), _, _ = step((est, settled), measurements[61], time)
+    (_, kept), _, _ = step((est, fresh), measurements[61], time)
+    assert not np.allclose(np.asarray(scored.chain_error), np.asarray(settled.chain_error))
+    np.testing.assert_array_equal(np.asarray(kept.chain_error), np.asarray(settled.chain_error))
+    np.testing.assert_array_equal(
+        np.asarray(kept.chain_velocities), np.asarray(scored.chain_velocities)
+    )
+    assert not np.allclose(np.asarray(kept.chain_velocities), np.asarray(settled.chain_velocities))
