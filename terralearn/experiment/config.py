@@ -99,6 +99,7 @@ _AT_MOST_ONE = {
     "learner.score_correlation",
     "learner.conflict_ratio",
     "learner.line_ratio",
+    "learner.stall_speed",
 }
 #: keys that must be strictly above 1 (a factor)
 _ABOVE_ONE = {"learner.range_factor"}

@@ -95,6 +95,14 @@ class LearnerConfig(eqx.Module):
         unchanged). ``"threshold"``: the two thresholds alone (:meth:`paper`).
     min_learning_time : no switch before this much driving [s] (60: the baseline's wheel-rate
         jumps excite the friction that the smoother learned policy no longer does).
+    stall_time, stall_speed : the stall fallback (docs/learner.md section 6). The forward
+        speed ``V . b1`` is smoothed with time constant ``stall_time`` [s] (5); when the
+        learned policy acts and the smoothed speed falls below ``stall_speed`` times the
+        desired speed (0.25), the rover is parked: the baseline drives for ``stall_time``
+        and the smoothing restarts from the desired speed. A policy judged over a 1 s
+        horizon can prefer standing still to a move that would slide (measured on the
+        30 deg, ``mu_s = 0.4`` terrain: parked for 500 s). ``stall_time = 0`` disables it
+        (:meth:`paper`).
     identifiable_rel_width : a coefficient is identifiable when its 95% interval's
         half-width is at most this fraction of its value.
     evidence_forgetting : per-step forgetting factor of the accumulated evidence (0.995:
@@ -198,6 +206,8 @@ class LearnerConfig(eqx.Module):
     fallback_distance: float = 0.15
     fallback_rule: str = eqx.field(static=True, default="compare")
     min_learning_time: float = 60.0
+    stall_time: float = 5.0
+    stall_speed: float = 0.25
     identifiable_rel_width: float = 0.05
     evidence_forgetting: float = 0.995
     evidence_weight: float = 1.0
@@ -229,6 +239,7 @@ class LearnerConfig(eqx.Module):
             control_starts=1,
             inject_estimate=False,
             fallback_rule="threshold",
+            stall_time=0.0,  # the paper has no stall rule
             # reports from every step, as before the range test (docs/learner.md section 4)
             range_test=False,
             # the wider control mutation was measured in the default mode only (section 7)
@@ -274,6 +285,8 @@ class LearnerState(eqx.Module):
     prediction_error: Float[Array, ""]  # smoothed one-step position error [m]
     tracking_error: Float[Array, ""]  # smoothed predicted tracking error [m]
     learned_active: Bool[Array, ""]
+    forward_speed: Float[Array, ""]  # smoothed V . b1 [m/s] (the stall fallback)
+    stall_hold: Float[Array, ""]  # time left [s] for the baseline after a stall
     first_switch_time: Float[Array, ""]
     switches: Int[Array, ""]
     steps: Int[Array, ""]
@@ -307,6 +320,7 @@ class LearnerInfo(eqx.Module):
     evidence_reset: Bool[Array, ""]  # this step's window contradicted the evidence
     velocity_reset: Bool[Array, ""]  # a challenger's own velocities replaced the stored ones
     located: Bool[Array, " D"]  # the range test: this step's information on each counted
+    stalled: Bool[Array, ""]  # the stall fallback holds the baseline in control
 
 
 #: transitions in the residual statistics before a step's evidence is whitened and counted
@@ -443,6 +457,8 @@ class Learner(eqx.Module):
         policy = policy or GainPolicy()
         if config.control_horizon < 1:
             raise ValueError(f"control_horizon: {config.control_horizon}; must be at least 1")
+        if not 0.0 <= float(config.stall_speed) < 1.0:
+            raise ValueError(f"stall_speed: {config.stall_speed}; must be in [0, 1)")
         if config.fallback_rule not in ("threshold", "compare"):
             raise ValueError(
                 f"fallback_rule: {config.fallback_rule!r} is not 'threshold' or 'compare'"
@@ -589,6 +605,8 @@ class Learner(eqx.Module):
             prediction_error=jnp.asarray(jnp.inf),
             tracking_error=jnp.asarray(jnp.inf),
             learned_active=jnp.zeros((), bool),
+            forward_speed=jnp.zeros(()),
+            stall_hold=jnp.zeros(()),
             first_switch_time=jnp.asarray(jnp.nan),
             switches=jnp.zeros((), jnp.int32),
             steps=jnp.zeros((), jnp.int32),
@@ -1191,6 +1209,25 @@ class Learner(eqx.Module):
             )
             ready |= resume
         fallback = (prediction_error > c.fallback_prediction_error) | off_track
+        # the stall fallback: a policy scored over the control horizon alone can prefer
+        # standing still (where any move slides) to driving on; the baseline drives the
+        # rover off such a spot before the learned policy may act again
+        beta_stall = jnp.clip(ctx.dt / jnp.maximum(c.stall_time, 1e-9), 0.0, 1.0)
+        forward = self.desired_speed - observation.speed_error
+        forward_speed = jnp.where(
+            jnp.isfinite(forward),
+            state.forward_speed + beta_stall * (forward - state.forward_speed),
+            state.forward_speed,
+        )
+        parked = (
+            (c.stall_time > 0)
+            & state.learned_active
+            & (forward_speed < c.stall_speed * self.desired_speed)
+        )
+        stall_hold = jnp.where(parked, c.stall_time, jnp.maximum(state.stall_hold - ctx.dt, 0.0))
+        forward_speed = jnp.where(parked, jnp.asarray(self.desired_speed, float), forward_speed)
+        stalled = stall_hold > 0.5 * ctx.dt  # float rounding of the countdown
+        fallback |= stalled
         active = jnp.where(state.learned_active, ~fallback, ready & ~fallback)
         learned_action = self.policy.action(acting_gains, obs_learner)
         baseline_action = baseline_policy(self.baseline, observation)
@@ -1264,6 +1301,8 @@ class Learner(eqx.Module):
             prediction_error=prediction_error,
             tracking_error=tracking_error,
             learned_active=active,
+            forward_speed=forward_speed,
+            stall_hold=stall_hold,
             first_switch_time=first_switch,
             switches=state.switches + switched.astype(jnp.int32),
             steps=state.steps + 1,
@@ -1291,6 +1330,7 @@ class Learner(eqx.Module):
             evidence_reset=conflict,
             velocity_reset=trapped,
             located=located & finite,
+            stalled=stalled,
         )
         return new_state, action, info
 

@@ -275,24 +275,31 @@ def test_the_evidence_keeps_the_weights_of_its_own_time():
         )
 
 
-def test_the_chains_are_scored_only_on_settled_residual_statistics():
-    # Just after an evidence reset the residual statistics rest on one transition, and the
-    # chains' errors whitened by that variance are 10^4-10^5 times the usual for every chain
-    # alike: one such step swamped the 5 s smoothing of all of them for half a minute on a
-    # glaze seed (docs/learner.md section 4). Such a step carries the chains' velocities on
-    # but leaves their smoothed errors as they were; with settled statistics it scores them.
+@pytest.fixture(scope="module")
+def glaze_online():
+    """The online learner on the 30 deg, mu_s = 0.4, mu_w = 0.6 terrain after 61 control
+    periods of a baseline drive's measurements (12 s: the challengers' test is armed)."""
     from terralearn.experiment.run import baseline_controller
     from terralearn.learn import OnlineLearner
 
     scenario = Scenario.paper().replace(slope=math.radians(30.0), mu_s=0.4, mu_w=0.6)
-    drive = simulate(scenario, baseline_controller(), jax.random.key(1), jnp.asarray(1.0), 62)
+    drive = simulate(scenario, baseline_controller(), jax.random.key(1), jnp.asarray(1.0), 90)
     measurements = np.asarray(drive.trace.measurement)
     online = OnlineLearner(learner=Learner.for_scenario(scenario), scenario=scenario)
     step = online.compiled_step()
     state = online.init(jax.random.key(0), measurements[0])
     for k in range(61):
         state, _, _ = step(state, measurements[k], np.float32(0.2 * k))
-    est, settled = state
+    return online, step, state, measurements
+
+
+def test_the_chains_are_scored_only_on_settled_residual_statistics(glaze_online):
+    # Just after an evidence reset the residual statistics rest on one transition, and the
+    # chains' errors whitened by that variance are 10^4-10^5 times the usual for every chain
+    # alike: one such step swamped the 5 s smoothing of all of them for half a minute on a
+    # glaze seed (docs/learner.md section 4). Such a step carries the chains' velocities on
+    # but leaves their smoothed errors as they were; with settled statistics it scores them.
+    _, step, (est, settled), measurements = glaze_online
     assert float(settled.residual_count) >= 5.0 and bool(np.isfinite(settled.chain_error).all())
     fresh = eqx.tree_at(
         lambda s: (s.residual_ss, s.residual_count),
@@ -308,3 +315,36 @@ def test_the_chains_are_scored_only_on_settled_residual_statistics():
         np.asarray(kept.chain_velocities), np.asarray(scored.chain_velocities)
     )
     assert not np.allclose(np.asarray(kept.chain_velocities), np.asarray(settled.chain_velocities))
+
+
+def test_a_learned_policy_that_parks_the_rover_hands_over_to_the_baseline(glaze_online):
+    # On this terrain a policy judged over a 1 s horizon can prefer standing still to any
+    # move, which slides: two seeds of benchmarks.learner_eval stood 0.2 m off the track for
+    # 400-500 s. Once the smoothed forward speed falls below a quarter of the desired one
+    # while the learned policy acts, the baseline drives for stall_time (5 s), and the
+    # smoothing restarts from the desired speed; a rover that moves keeps its policy.
+    online, step, (est, state), measurements = glaze_online
+    config = online.learner.config
+    v_d = float(online.learner.desired_speed)
+    acting = eqx.tree_at(
+        lambda s: (s.learned_active, s.first_switch_time),
+        state,
+        (jnp.ones((), bool), jnp.asarray(10.0, state.first_switch_time.dtype)),
+    )
+    parked = eqx.tree_at(lambda s: s.forward_speed, acting, jnp.zeros(()) + 0.1 * v_d)
+    moving = eqx.tree_at(lambda s: s.forward_speed, acting, jnp.zeros(()) + v_d)
+    time = np.float32(0.2 * 61)
+    (_, after), _, info = step((est, parked), measurements[61], time)
+    assert bool(info.stalled) and int(info.acted) == 0
+    assert float(after.stall_hold) == pytest.approx(config.stall_time)
+    assert float(after.forward_speed) == pytest.approx(v_d)
+    (_, kept), _, info = step((est, moving), measurements[61], time)
+    assert not bool(info.stalled) and float(kept.stall_hold) == 0.0
+    held, k = (est, after), 62
+    hold_steps = round(config.stall_time / float(online.scenario.dt))
+    for _ in range(hold_steps - 1):  # the baseline keeps control through the hold
+        held, _, info = step(held, measurements[k], np.float32(0.2 * k))
+        assert bool(info.stalled) and int(info.acted) == 0
+        k += 1
+    held, _, info = step(held, measurements[k], np.float32(0.2 * k))
+    assert not bool(info.stalled)
