@@ -148,6 +148,8 @@ def _trace_table(controller: str, seed: int, result, step_times, learner=None) -
         # who the compare rule of docs/learner.md section 6 favoured, and why
         column["tracking_learned_pred"] = np.asarray(trace.controller.learned_tracking[:n])
         column["tracking_baseline_pred"] = np.asarray(trace.controller.baseline_tracking[:n])
+        # the stall fallback of the same section holds the baseline in control
+        column["stalled"] = np.asarray(trace.controller.stalled[:n])
     return pa.table(column)
 
 

@@ -75,7 +75,7 @@ def test_run_directory_contents(run_dir):
         )
         assert set(table.column("seed").to_pylist()) == {0, 1}
     ga = pq.read_table(run_dir / "traces" / "ga.parquet")
-    assert {"mu_w_hat", "mu_w_low", "mu_w_high", "K_00", "K_12"} <= set(ga.column_names)
+    assert {"mu_w_hat", "mu_w_low", "mu_w_high", "K_00", "K_12", "stalled"} <= set(ga.column_names)
     tables = json.loads((run_dir / "tables.json").read_text())
     for name in ("table3", "table4", "table5", "table6"):
         assert name in tables
