@@ -95,14 +95,16 @@ class LearnerConfig(eqx.Module):
         unchanged). ``"threshold"``: the two thresholds alone (:meth:`paper`).
     min_learning_time : no switch before this much driving [s] (60: the baseline's wheel-rate
         jumps excite the friction that the smoother learned policy no longer does).
-    stall_time, stall_speed : the stall fallback (docs/learner.md section 6). The forward
-        speed ``V . b1`` is smoothed with time constant ``stall_time`` [s] (5); when the
-        learned policy acts and the smoothed speed falls below ``stall_speed`` times the
+    stall_time, stall_speed : the stall fallback, an option (docs/learner.md section 6).
+        The forward speed ``V . b1`` is smoothed with time constant ``stall_time`` [s]; when
+        the learned policy acts and the smoothed speed falls below ``stall_speed`` times the
         desired speed (0.25), the rover is parked: the baseline drives for ``stall_time``
         and the smoothing restarts from the desired speed. A policy judged over a 1 s
-        horizon can prefer standing still to a move that would slide (measured on the
-        30 deg, ``mu_s = 0.4`` terrain: parked for 500 s). ``stall_time = 0`` disables it
-        (:meth:`paper`).
+        horizon can prefer standing still to a move that would slide (on the 30 deg,
+        ``mu_s = 0.4`` terrain two of ten seeds stood for 400-500 s). 0 (the default)
+        disables it: measured at 5 s on that terrain, the rover finished its laps sooner and
+        J fell, but the baseline's drives out of those spots went farther off the track
+        than the stops.
     identifiable_rel_width : a coefficient is identifiable when its 95% interval's
         half-width is at most this fraction of its value.
     evidence_forgetting : per-step forgetting factor of the accumulated evidence (0.995:
@@ -206,7 +208,7 @@ class LearnerConfig(eqx.Module):
     fallback_distance: float = 0.15
     fallback_rule: str = eqx.field(static=True, default="compare")
     min_learning_time: float = 60.0
-    stall_time: float = 5.0
+    stall_time: float = 0.0
     stall_speed: float = 0.25
     identifiable_rel_width: float = 0.05
     evidence_forgetting: float = 0.995
@@ -239,7 +241,6 @@ class LearnerConfig(eqx.Module):
             control_starts=1,
             inject_estimate=False,
             fallback_rule="threshold",
-            stall_time=0.0,  # the paper has no stall rule
             # reports from every step, as before the range test (docs/learner.md section 4)
             range_test=False,
             # the wider control mutation was measured in the default mode only (section 7)

@@ -285,7 +285,9 @@ def glaze_online():
     scenario = Scenario.paper().replace(slope=math.radians(30.0), mu_s=0.4, mu_w=0.6)
     drive = simulate(scenario, baseline_controller(), jax.random.key(1), jnp.asarray(1.0), 90)
     measurements = np.asarray(drive.trace.measurement)
-    online = OnlineLearner(learner=Learner.for_scenario(scenario), scenario=scenario)
+    # the stall fallback (an option) on: its own test below; the chains' test is unaffected
+    config = dataclasses.replace(LearnerConfig(), stall_time=5.0)
+    online = OnlineLearner(learner=Learner.for_scenario(scenario, config), scenario=scenario)
     step = online.compiled_step()
     state = online.init(jax.random.key(0), measurements[0])
     for k in range(61):
@@ -321,7 +323,7 @@ def test_a_learned_policy_that_parks_the_rover_hands_over_to_the_baseline(glaze_
     # On this terrain a policy judged over a 1 s horizon can prefer standing still to any
     # move, which slides: two seeds of benchmarks.learner_eval stood 0.2 m off the track for
     # 400-500 s. Once the smoothed forward speed falls below a quarter of the desired one
-    # while the learned policy acts, the baseline drives for stall_time (5 s), and the
+    # while the learned policy acts, the baseline drives for stall_time (here 5 s), and the
     # smoothing restarts from the desired speed; a rover that moves keeps its policy.
     online, step, (est, state), measurements = glaze_online
     config = online.learner.config
