@@ -102,9 +102,9 @@ class LearnerConfig(eqx.Module):
         and the smoothing restarts from the desired speed. A policy judged over a 1 s
         horizon can prefer standing still to a move that would slide (on the 30 deg,
         ``mu_s = 0.4`` terrain two of ten seeds stood for 400-500 s). 0 (the default)
-        disables it: measured at 5 s on that terrain, the rover finished its laps sooner and
-        J fell, but the baseline's drives out of those spots went farther off the track
-        than the stops.
+        disables it: measured at 5 s on that terrain J fell (ratio 0.36 against 0.45), but
+        the baseline's drives out of those spots went farther off the track than the stops
+        (1.27 against 0.49 m at worst, medians over ten seeds).
     identifiable_rel_width : a coefficient is identifiable when its 95% interval's
         half-width is at most this fraction of its value.
     evidence_forgetting : per-step forgetting factor of the accumulated evidence (0.995:
@@ -146,7 +146,7 @@ class LearnerConfig(eqx.Module):
         better than the best without being ``conflict_ratio`` times better: injected, the GA
         refines them where a trap would never spring. Where two coefficients are coupled
         (every model that sticks where the rover slides is about equally wrong), the level
-        that leads out of the plateau beats the best by only 5-10% (docs/learner.md
+        that leads out of the plateau beats the best by only 3-7% (docs/learner.md
         section 4).
     neighbour_challengers : window fitness only: 2 (3^D - 1) more challengers, the GA
         best's joint neighbours at factors ``2^(+-1/2)`` and ``2^(+-1/8)`` (and 1) from the
@@ -943,7 +943,8 @@ class Learner(eqx.Module):
             # a step scores the chains only once the whitening variance rests on a few
             # residuals: just after an evidence reset it rests on one or two, and one
             # step's error whitened by it (10^4-10^5 times the usual) would swamp the
-            # smoothed errors of every chain alike for a minute (docs/learner.md section 4)
+            # smoothed errors of every chain alike for half a minute
+            # (docs/learner.md section 4)
             scored = chain_ok & (state.residual_count >= MIN_WHITENING_RESIDUALS)
             chain_error = jnp.where(
                 scored,
