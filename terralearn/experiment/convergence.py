@@ -38,3 +38,19 @@ def control_convergence_time(times, acted, distance, band=0.05):
     acted = np.asarray(acted)
     bad = (acted != 1) | ~(np.abs(np.asarray(distance, float)) <= band)
     return _settle_time(np.asarray(times, float), bad)
+
+
+def settle_time_masked(times, bad, active):
+    """:func:`_settle_time` of the ``active`` steps, on fixed-length arrays (jit/vmap-able:
+    a trace's steps past the run's end are inactive): the time of the first active step
+    after the last bad active step; NaN if the last active step is bad or none is active.
+    The active steps are a prefix, as in a :class:`~terralearn.experiment.loop.Trace`."""
+    import jax.numpy as jnp
+
+    n = jnp.sum(active)
+    index = jnp.arange(times.shape[0])
+    last_bad = jnp.max(jnp.where(bad & active, index, -1))
+    settled = jnp.where(
+        last_bad < 0, times[0], times[jnp.minimum(last_bad + 1, times.shape[0] - 1)]
+    )
+    return jnp.where((n == 0) | (last_bad == n - 1), jnp.nan, settled)

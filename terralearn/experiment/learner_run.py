@@ -6,11 +6,12 @@ from __future__ import annotations
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ..learn import Learner, LearnerConfig, OnlineLearner
 from ..scenario import Scenario
-from .convergence import control_convergence_time, dynamics_convergence_time
+from .convergence import control_convergence_time, dynamics_convergence_time, settle_time_masked
 from .metrics import compute_metrics
 from .run import summary, timed_simulate
 
@@ -116,4 +117,45 @@ def learner_online_summary(learner: Learner, scenario: Scenario, result, seed: i
             int(np.argmax(diff > 1e-4)) if np.any(diff > 1e-4) else n + 1
         ),
         "step_times_s": step_times,
+    }
+
+
+def learner_result(scenario: Scenario, learner: Learner, result, band=0.05, tolerance=0.05):
+    """A learner run reduced on the device (jit/vmap-able; the ``summary`` of
+    :func:`~terralearn.experiment.batch.sweep`): the convergence times and metrics of
+    :func:`learner_summary`, the final estimates and the acting gains, as arrays. The
+    dynamics convergence is against the true coefficients where the model's parameter
+    names are the terrain's (the friction model's ``mu_s``, ``mu_w``), else against the
+    final estimates."""
+    trace = result.trace
+    active = trace.active
+    last = jnp.maximum(jnp.sum(active) - 1, 0)
+    est = trace.controller.estimates
+    identifiable = est.identifiable[last]
+    names = learner.model.names
+    if all(hasattr(scenario.terrain, name) for name in names):
+        reference = jnp.stack([jnp.asarray(getattr(scenario.terrain, n), float) for n in names])
+    else:
+        reference = est.value[last]
+    rel = jnp.abs(est.value - reference) / jnp.maximum(jnp.abs(reference), 1e-12)
+    off = jnp.any(identifiable & ~(rel <= tolerance), axis=1)
+    t_dyn = jnp.where(jnp.any(identifiable), settle_time_masked(trace.time, off, active), jnp.nan)
+    bad = (trace.acted != 1) | ~(jnp.abs(trace.distance) <= band)
+    t_ctrl = settle_time_masked(trace.time, bad, active)
+    acted = active & (trace.acted == 1)
+    first = jnp.argmax(acted)
+    return {
+        "metrics": compute_metrics(
+            trace, scenario.dt, scenario.track, jnp.where(jnp.isfinite(t_ctrl), t_ctrl, 0.0)
+        ),
+        "metrics_full": result.metrics,
+        "T_c_dynamics": t_dyn,
+        "T_c_control": t_ctrl,
+        "switch_time_s": jnp.where(jnp.any(acted), trace.time[first], jnp.nan),
+        "learned_fraction": jnp.sum(acted) / jnp.maximum(jnp.sum(active), 1),
+        "value": est.value[last],
+        "low": est.low[last],
+        "high": est.high[last],
+        "identifiable": identifiable,
+        "K": learner.policy.gains(trace.controller.acting_gains[last]),
     }

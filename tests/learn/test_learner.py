@@ -423,3 +423,25 @@ def test_a_batch_of_rovers_gives_each_single_run_its_numbers():
         np.testing.assert_allclose(np.asarray(batch_values[i]), np.asarray(values), rtol=1e-4)
     apart = np.abs(np.asarray(batch_values[0]) / np.asarray(batch_values[1]) - 1.0)
     assert apart.max() > 0.3
+
+
+def test_the_on_device_summary_of_a_run_is_the_host_one(icy_run):
+    # the reduction a sweep applies to each learner run before it leaves the device
+    from terralearn.experiment.learner_run import learner_result, learner_summary
+
+    scenario, learner, result = icy_run
+    host = learner_summary(learner, scenario, result, 7, 100, 0.0)
+    device = jax.jit(learner_result)(scenario, learner, result)
+    for key in ("T_c_dynamics", "T_c_control", "switch_time_s", "learned_fraction"):
+        want, got = host[key], float(device[key])
+        assert (np.isnan(want) and np.isnan(got)) or got == pytest.approx(want, abs=1e-6), key
+    assert np.isfinite(host["T_c_dynamics"])  # the icy drive identifies mu_w
+    assert float(device["metrics"].J_tot) == pytest.approx(host["J_tot"], rel=1e-5)
+    assert float(device["metrics_full"].J_tot) == pytest.approx(host["J_tot_full"], rel=1e-5)
+    for i, name in enumerate(learner.model.names):
+        assert float(device["value"][i]) == pytest.approx(host[f"{name}_hat"], rel=1e-6)
+        assert [float(device["low"][i]), float(device["high"][i])] == pytest.approx(
+            host[f"{name}_ci"], rel=1e-6
+        )
+        assert bool(device["identifiable"][i]) == host[f"{name}_identifiable"]
+    np.testing.assert_allclose(device["K"], host["K"], rtol=1e-6)

@@ -1,0 +1,182 @@
+"""Many closed-loop runs as one compiled batch: terrains x seeds.
+
+:func:`sweep` runs :func:`~terralearn.experiment.run.simulate` for every pair of a terrain
+(a scenario and the controller built for it) and a seed, as one compiled program:
+
+* **Terrains are a vmap.** The scenarios (and the controllers) are pytrees of one
+  structure; the leaves in which they differ (slope, friction, a learner's told slope) are
+  stacked and each run gathers its terrain's, the others stay shared and concrete (the
+  time step, the track, the sizes), so nothing that must be static is traced.
+* **Runs are split over the devices** (:func:`jax.shard_map`, one shard per device; on the
+  CPU every core can show as a device, see :func:`use_cpu_cores`).
+* **Within a device, in chunks** (``jax.lax.map`` with ``batch_size``): each chunk is a vmap
+  of ``chunk`` runs, and the chunks run one after another. On the CPU a batch much larger
+  than a few hundred rows is bound by memory traffic between the stepper's kernels, so a
+  chunk keeps each kernel's arrays in cache (``benchmarks/RESULTS.md``, throughput); and a
+  chunk stops when its own runs reach their laps, not when the slowest run of the batch does.
+
+A run's result is reduced on the device by ``summary`` before it leaves the map (by
+default the metrics and the final controller state, not the per-step trace), so a campaign
+of thousands of runs does not hold thousands of traces.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .run import RunResult, default_steps, simulate
+
+
+def use_cpu_cores(cores: int | None = None) -> int:
+    """Show ``cores`` CPU cores (default: all this process may use) as that many JAX
+    devices, so that :func:`sweep` splits its runs over them. Takes effect only before JAX
+    has started its CPU backend (call it first); returns the number of devices set."""
+    n = cores or len(os.sched_getaffinity(0))
+    jax.config.update("jax_num_cpu_devices", n)
+    return n
+
+
+def split_shared(trees: Sequence) -> tuple[object, object]:
+    """``(shared, stacked)`` for a sequence of pytrees of one structure: ``shared`` is the
+    first tree with every leaf in which the trees differ replaced by ``None``; ``stacked``
+    holds those leaves, stacked along a new leading axis (and ``None`` elsewhere).
+    A number that differs is stacked as an array (it becomes traced); any other leaf
+    that is not an array must be equal in every tree."""
+    if not trees:
+        raise ValueError("sweep: no terrains")
+    leaves0, treedef = jax.tree.flatten(trees[0])
+    columns = [[leaf] for leaf in leaves0]
+    for i, tree in enumerate(trees[1:], start=1):
+        leaves, other = jax.tree.flatten(tree)
+        if other != treedef:
+            raise ValueError(f"sweep: terrain {i} has another structure than terrain 0")
+        for column, leaf in zip(columns, leaves, strict=True):
+            column.append(leaf)
+    shared, stacked = [], []
+    for column in columns:
+        first = column[0]
+        if not eqx.is_array(first):
+            if all(leaf == first for leaf in column[1:]):
+                shared.append(first)
+                stacked.append(None)
+                continue
+            if not all(isinstance(leaf, int | float | np.number) for leaf in column):
+                raise ValueError(f"sweep: a non-numeric setting differs between terrains: {column}")
+        arrays = [np.asarray(_data(leaf)) for leaf in column]
+        if all(a.shape == arrays[0].shape and np.array_equal(a, arrays[0]) for a in arrays):
+            shared.append(first)
+            stacked.append(None)
+        else:
+            shared.append(None)
+            stacked.append(jnp.stack([jnp.asarray(leaf) for leaf in column]))
+    return jax.tree.unflatten(treedef, shared), jax.tree.unflatten(treedef, stacked)
+
+
+def _data(leaf):
+    """An array's values as NumPy can compare them (a typed PRNG key: its key data)."""
+    if hasattr(leaf, "dtype") and jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+        return jax.random.key_data(leaf)
+    return leaf
+
+
+def _pick(shared, stacked, index):
+    """The tree of terrain ``index`` from :func:`split_shared`'s halves."""
+    treedef = jax.tree.structure(shared, is_leaf=lambda x: x is None)
+    picked = [
+        s if b is None else b[index]
+        for s, b in zip(
+            jax.tree.leaves(shared, is_leaf=lambda x: x is None),
+            jax.tree.leaves(stacked, is_leaf=lambda x: x is None),
+            strict=True,
+        )
+    ]
+    return jax.tree.unflatten(treedef, picked)
+
+
+def final_result(scenario, controller, result: RunResult) -> RunResult:
+    """The default ``summary``: the run's metrics and final controller state, no trace."""
+    del scenario, controller
+    return RunResult(trace=None, metrics=result.metrics, controller_state=result.controller_state)
+
+
+def sweep(
+    scenarios: Sequence,
+    controllers: Sequence,
+    seeds: Sequence[int],
+    laps: int,
+    *,
+    steps: int | None = None,
+    summary: Callable | None = final_result,
+    chunk: int = 64,
+    devices: Sequence | None = None,
+):
+    """Run every terrain (``scenarios[t]`` driven by ``controllers[t]``) with every seed.
+
+    Returns ``(results, wall_s)``: ``results`` is ``summary(scenario, controller,
+    result)`` of each run (a pytree of arrays; ``summary=None`` keeps the whole
+    :class:`RunResult`, trace included) with two leading axes ``(terrain, seed)``, and
+    ``wall_s`` the time of the whole batch after compilation [s]. A run's key is
+    ``jax.random.key(seed)``, as :func:`~terralearn.experiment.run.timed_simulate` uses, so
+    a run here and a single run of the same seed start from the same draws. ``steps``
+    (default: :func:`default_steps` of the first scenario) is the trace length of every run;
+    ``chunk`` runs are vmapped together on a device, and the runs are split over ``devices``
+    (default: every device JAX shows).
+    """
+    scenarios, controllers, seeds = list(scenarios), list(controllers), list(seeds)
+    if len(controllers) != len(scenarios):
+        raise ValueError(
+            f"sweep: {len(controllers)} controllers for {len(scenarios)} terrains (one each)"
+        )
+    if not seeds:
+        raise ValueError("sweep: no seeds")
+    if chunk < 1:
+        raise ValueError(f"sweep: chunk must be at least 1 (got {chunk})")
+    devices = list(jax.devices() if devices is None else devices)
+    steps = default_steps(scenarios[0], laps) if steps is None else int(steps)
+    scenario_shared, scenario_stacked = split_shared(scenarios)
+    controller_shared, controller_stacked = split_shared(controllers)
+    laps_arr = jnp.asarray(float(laps))
+
+    def one(terrain, key_data):
+        scenario = _pick(scenario_shared, scenario_stacked, terrain)
+        controller = _pick(controller_shared, controller_stacked, terrain)
+        key = jax.random.wrap_key_data(key_data)
+        result = simulate(scenario, controller, key, laps_arr, steps)
+        return result if summary is None else summary(scenario, controller, result)
+
+    def local(terrains, keys):
+        return jax.lax.map(lambda x: one(*x), (terrains, keys), batch_size=chunk)
+
+    T, S = len(scenarios), len(seeds)
+    total = T * S
+    per_device = -(-total // len(devices))
+    padded = per_device * len(devices)  # runs repeat the last one up to a multiple
+    index = np.minimum(np.arange(padded), total - 1)
+    terrains = jnp.asarray(index // S, jnp.int32)
+    keys = jnp.stack([jax.random.key_data(jax.random.key(seeds[i % S])) for i in index])
+    if len(devices) > 1:
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+        mesh = Mesh(np.asarray(devices), ("runs",))
+        spec = PartitionSpec("runs")
+        terrains, keys = (jax.device_put(x, NamedSharding(mesh, spec)) for x in (terrains, keys))
+        # check_vma off: the stepper's scan carries start as constants that the per-device
+        # body makes device-varying, which the check would refuse
+        run = jax.jit(
+            jax.shard_map(local, mesh=mesh, in_specs=(spec, spec), out_specs=spec, check_vma=False)
+        )
+    else:
+        run = jax.jit(local)
+    compiled = run.lower(terrains, keys).compile()
+    start = time.perf_counter()
+    out = jax.block_until_ready(compiled(terrains, keys))
+    wall = time.perf_counter() - start
+    results = jax.tree.map(lambda x: x[:total].reshape((T, S) + x.shape[1:]), out)
+    return results, wall

@@ -1,0 +1,94 @@
+"""``sweep``: terrains x seeds as one compiled batch, split over devices and in chunks."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from terralearn import Scenario
+from terralearn.experiment.batch import split_shared, sweep
+from terralearn.experiment.convergence import _settle_time, settle_time_masked
+from terralearn.experiment.run import baseline_controller, simulate
+from terralearn.learn import Learner, LearnerConfig
+
+STEPS = 150
+PAPER = Scenario.paper()
+ICY = PAPER.replace(slope=math.radians(20.0), mu_s=3.0, mu_w=0.6)
+
+
+@pytest.fixture(scope="module")
+def baseline_sweep():
+    controller = baseline_controller()
+    results, wall = sweep(
+        [PAPER, ICY], [controller, controller], [3, 7, 11], 1, steps=STEPS, summary=None, chunk=2
+    )
+    return controller, results, wall
+
+
+def test_a_sweep_run_is_the_single_run_of_its_terrain_and_seed(baseline_sweep):
+    controller, results, wall = baseline_sweep
+    assert wall > 0.0
+    assert results.trace.truth.shape == (2, 3, STEPS, 6)
+    for t, scenario in enumerate([PAPER, ICY]):
+        for j, seed in enumerate([3, 7, 11]):
+            single = simulate(scenario, controller, jax.random.key(seed), jnp.asarray(1.0), STEPS)
+            # the same draws and terrain: the same drive to float rounding (batched kernels)
+            np.testing.assert_allclose(
+                results.trace.truth[t, j], single.trace.truth, atol=1e-3, rtol=0
+            )
+            np.testing.assert_allclose(results.metrics.J_tot[t, j], single.metrics.J_tot, rtol=1e-4)
+    # the terrains differ: on 20 deg with mu_w = 0.6 the same seed drives otherwise
+    assert np.abs(results.trace.truth[0, 0] - results.trace.truth[1, 0]).max() > 1e-2
+
+
+def test_chunks_and_the_remainder_do_not_change_the_runs(baseline_sweep):
+    controller, results, _ = baseline_sweep  # chunks of 2 over 6 runs
+    whole, _ = sweep(
+        [PAPER, ICY], [controller, controller], [3, 7, 11], 1, steps=STEPS, summary=None, chunk=4
+    )  # one chunk of 4 and a remainder of 2
+    np.testing.assert_allclose(whole.trace.truth, results.trace.truth, atol=1e-3, rtol=0)
+    # the default summary keeps the metrics and drops the trace
+    reduced, _ = sweep([PAPER, ICY], [controller, controller], [3, 7, 11], 1, steps=STEPS)
+    assert reduced.trace is None
+    np.testing.assert_allclose(reduced.metrics.J_tot, results.metrics.J_tot, rtol=1e-4)
+
+
+def test_only_the_leaves_that_differ_between_terrains_are_stacked():
+    learners = [Learner.for_scenario(s, LearnerConfig.paper()) for s in (PAPER, ICY)]
+    shared, stacked = split_shared([PAPER, ICY])
+    # the terrain's slope and friction differ: stacked, one row per terrain
+    assert shared.terrain.slope is None and shared.terrain.mu_w is None
+    np.testing.assert_allclose(stacked.terrain.mu_w, [1.0, 0.6])
+    # the rest is shared and stays concrete (the time step must be: the learner reads it)
+    assert stacked.dt is None and shared.dt == PAPER.dt
+    assert stacked.track.points is None and shared.track.points is PAPER.track.points
+    # a learner is told the slope: that leaf differs, its population sizes are static
+    shared_l, stacked_l = split_shared(learners)
+    differing = [x for x in jax.tree.leaves(stacked_l) if x is not None]
+    assert differing and all(x.shape[0] == 2 for x in differing)
+    assert any(np.allclose(x, [math.radians(30.0), math.radians(20.0)]) for x in differing)
+    assert shared_l.config.dynamics_size == 8
+
+
+def test_terrains_that_do_not_fit_together_are_refused():
+    with pytest.raises(ValueError, match="another structure"):
+        split_shared([PAPER, baseline_controller()])
+    controller = baseline_controller()
+    with pytest.raises(ValueError, match="controllers for 2 terrains"):
+        sweep([PAPER, ICY], [controller], [0], 1, steps=5)
+    with pytest.raises(ValueError, match="chunk"):
+        sweep([PAPER], [controller], [0], 1, steps=5, chunk=0)
+
+
+def test_the_masked_settle_time_is_the_host_one():
+    rng = np.random.default_rng(0)
+    times = np.arange(40) * 0.2
+    for _ in range(200):
+        n = int(rng.integers(0, 41))
+        bad = rng.random(40) < rng.choice([0.0, 0.1, 0.5])
+        active = np.arange(40) < n
+        got = float(settle_time_masked(jnp.asarray(times), jnp.asarray(bad), jnp.asarray(active)))
+        want = _settle_time(times[:n], bad[:n]) if n else float("nan")
+        assert (np.isnan(got) and np.isnan(want)) or got == pytest.approx(want)
