@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from terralearn import Scenario
+from terralearn.experiment.batch import compile_sweep
 from terralearn.experiment.run import simulate
 from terralearn.learn import Learner, LearnerConfig
 
@@ -47,6 +48,10 @@ CONFIGS = {
 }
 #: configurations also run with the batch sharded over the host devices, at these sizes
 SHARDED = {"paper": (1024,)}
+#: configurations also run through ``terralearn.experiment.batch.sweep`` (split over the
+#: host devices, each device's share in chunks of ``CHUNK`` rovers), at these sizes
+SWEPT = {"paper": (1024, 4096), "default": (1024,)}
+CHUNK = 64
 
 
 def _sharded_keys(keys):
@@ -60,37 +65,50 @@ def _sharded_keys(keys):
     return jax.random.wrap_key_data(data)
 
 
-def run(configs=CONFIGS, steps=10) -> list[dict]:
+def _compiled(mode, name, scenario, learner, batch, steps, devices):
+    """The compiled batch of ``batch`` rovers for ``steps`` periods as a blocking call of no
+    arguments, and its row label: ``mode`` ``"vmap"`` (one vmapped batch), ``"sharded"``
+    (that batch split over the devices) or ``"sweep"`` (:func:`compile_sweep`)."""
+    if mode == "sweep":
+        go = compile_sweep([scenario], [learner], range(batch), 100, steps=steps, chunk=CHUNK)
+        return go, f"{name}, sweep over {devices} device(s) in chunks of {CHUNK}"
+    keys = jax.random.split(jax.random.key(0), batch)
+    if mode == "sharded":
+        keys = _sharded_keys(keys)
+    compiled = _batch(scenario, learner, steps).lower(keys).compile()
+    label = f"{name}, sharded over {devices} devices" if mode == "sharded" else name
+    return (lambda: jax.block_until_ready(compiled(keys))), label
+
+
+def run(configs=CONFIGS, steps=10, swept=None) -> list[dict]:
     scenario = Scenario.paper()
     per_experiment = ten_lap_steps(scenario)
     rows = []
     devices = len(jax.devices())
-    runs = [(name, make, batches, False) for name, (make, batches) in configs.items()]
+    swept = {n: b for n, b in SWEPT.items() if n in configs} if swept is None else swept
+    runs = [(name, make, batches, "vmap") for name, (make, batches) in configs.items()]
     if devices > 1:
         runs += [
-            (name, configs[name][0], batches, True)
+            (name, configs[name][0], batches, "sharded")
             for name, batches in SHARDED.items()
             if name in configs
         ]
-    for name, make_config, batches, sharded in runs:
+    runs += [(name, configs[name][0], batches, "sweep") for name, batches in swept.items()]
+    for name, make_config, batches, mode in runs:
         learner = Learner.for_scenario(scenario, make_config())
         for batch in batches:
-            keys = jax.random.split(jax.random.key(0), batch)
-            if sharded:
-                keys = _sharded_keys(keys)
-
             start = time.perf_counter()
-            compiled = _batch(scenario, learner, steps).lower(keys).compile()
+            go, label = _compiled(mode, name, scenario, learner, batch, steps, devices)
             compile_s = time.perf_counter() - start
             walls = []
             while len(walls) < 2 and sum(walls) < 5.0:  # best of 2, or one run of >= 5 s
                 start = time.perf_counter()
-                jax.block_until_ready(compiled(keys))
+                go()
                 walls.append(time.perf_counter() - start)
             wall = min(walls)
             rows.append(
                 {
-                    "config": f"{name}, sharded over {devices} devices" if sharded else name,
+                    "config": label,
                     "batch": batch,
                     "steps": steps,
                     "compile_s": compile_s,

@@ -1,4 +1,4 @@
-"""Command line: ``terralearn run``.
+"""Command line: ``terralearn run``, ``sweep``, ``reproduce``, ``report``.
 
 Bad input gets one line on stderr naming the argument, exit status 2, no traceback.
 """
@@ -40,6 +40,11 @@ def _integer(text):
         raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
 
 
+def _finite_list(text):
+    """A comma-separated list of numbers."""
+    return [_finite(part) for part in text.split(",")]
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="terralearn", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -57,6 +62,22 @@ def build_parser() -> argparse.ArgumentParser:
         help="--controller ga: give the learner the true mu_s, mu_w (its friction model pinned"
         " to them, +-0.1%%): the control side alone",
     )
+    sw = sub.add_parser(
+        "sweep",
+        help="many seeds on a grid of terrains as one compiled batch over every core",
+    )
+    sw.add_argument("--controller", default="ga", help="baseline or ga (ga: beside the baseline)")
+    sw.add_argument("--seeds", type=_integer, default=10, help="seeds per terrain (default 10)")
+    sw.add_argument("--first-seed", type=_integer, default=0, help="the first seed (default 0)")
+    sw.add_argument("--laps", type=_integer, default=10, help="laps per run (>= 1)")
+    sw.add_argument("--slope", type=_finite_list, default=[30.0], help="slopes [deg], a,b,...")
+    sw.add_argument("--mu-s", type=_finite_list, default=[5.0], help="mu_s values, a,b,...")
+    sw.add_argument("--mu-w", type=_finite_list, default=[1.0], help="mu_w values, a,b,...")
+    sw.add_argument("--chunk", type=_integer, default=64, help="runs vmapped together (64)")
+    sw.add_argument("--cores", type=_integer, help="CPU cores to use (default: all usable)")
+    sw.add_argument("--out", metavar="FILE.parquet", help="write one row per run here")
+    sw.add_argument("--force", action="store_true", help="replace an existing --out")
+    sw.add_argument("--json", action="store_true", help="print one JSON object")
     rep = sub.add_parser("reproduce", help="the paper's experiment: tables and figures")
     rep.add_argument("--seeds", type=_integer, help="seeds (default 5, or the config's)")
     rep.add_argument("--laps", type=_integer, help="laps per run (default 10)")
@@ -246,6 +267,127 @@ def _finite_or_none(value):
     return value
 
 
+def _validate_sweep(args) -> None:
+    if args.controller not in ("baseline", "ga"):
+        raise UsageError(
+            f"argument --controller: unknown controller {args.controller!r} "
+            "(choose from baseline, ga)"
+        )
+    for flag, value in (("--seeds", args.seeds), ("--laps", args.laps), ("--chunk", args.chunk)):
+        if value < 1:
+            raise UsageError(f"argument {flag}: must be >= 1, got {value}")
+    if args.first_seed < 0:
+        raise UsageError(f"argument --first-seed: must be >= 0, got {args.first_seed}")
+    if args.cores is not None and args.cores < 1:
+        raise UsageError(f"argument --cores: must be >= 1, got {args.cores}")
+    bad = [v for v in args.slope if not 0.0 <= v < 60.0]
+    if bad:
+        raise UsageError(f"argument --slope: must be in [0, 60) degrees, got {bad[0]}")
+    for flag, values in (("--mu-s", args.mu_s), ("--mu-w", args.mu_w)):
+        bad = [v for v in values if v < 0.0]
+        if bad:
+            raise UsageError(f"argument {flag}: must be >= 0, got {bad[0]}")
+    if args.out is not None:
+        if not args.out.endswith(".parquet"):
+            raise UsageError(f"argument --out: must end in .parquet, got {args.out!r}")
+        folder = os.path.dirname(os.path.abspath(args.out))
+        if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
+            raise UsageError(f"argument --out: cannot write to {folder!r}")
+        if os.path.exists(args.out) and not args.force:
+            raise UsageError(f"argument --out: {args.out!r} exists (--force replaces it)")
+
+
+def _sweep(args) -> int:
+    _validate_sweep(args)
+    import jax
+
+    from .experiment.batch import campaign, terrain_grid, use_cpu_cores
+
+    cores = use_cpu_cores(args.cores)  # before anything starts JAX's CPU backend
+    _enable_compilation_cache()
+    terrains = terrain_grid(args.slope, args.mu_s, args.mu_w)
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    rows, walls = campaign(terrains, args.controller, seeds, args.laps, chunk=args.chunk)
+    if args.out is not None:
+        import io
+
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        from ._io import atomic_write
+
+        buffer = io.BytesIO()
+        pq.write_table(pa.Table.from_pylist(rows), buffer)
+        atomic_write(args.out, buffer.getvalue())
+    info = {
+        "controller": args.controller,
+        "terrains": len(terrains),
+        "seeds": seeds,
+        "laps": args.laps,
+        "devices": len(jax.devices()),
+        "cores": cores,
+        "chunk": args.chunk,
+        "wall_s": walls,
+        "runs_per_s": {k: len(rows) / w for k, w in walls.items()},
+    }
+    if args.json:
+        runs = [{k: _finite_or_none(v) for k, v in r.items()} for r in rows]
+        print(json.dumps({**info, "runs": runs}, allow_nan=False))
+        return 0
+    _print_sweep(info, terrains, rows, args.out)
+    return 0
+
+
+def _print_sweep(info, terrains, rows, out) -> None:
+    import numpy as np
+
+    walls = ", ".join(
+        f"{k} {w:.1f} s ({info['runs_per_s'][k]:.2f} runs/s)" for k, w in info["wall_s"].items()
+    )
+    print(
+        f"terralearn sweep: controller={info['controller']} {info['terrains']} terrain(s) x "
+        f"{len(info['seeds'])} seed(s) x {info['laps']} lap(s), {info['devices']} device(s), "
+        f"chunks of {info['chunk']}; after compilation: {walls}"
+    )
+    ga = info["controller"] == "ga"
+    header = ["slope", "mu_s", "mu_w", "laps (min)", "J_tot baseline, median"]
+    if ga:
+        header += [
+            "J ratio, median (max)",
+            "T_c control [s], median",
+            "in control by 150 s",
+            "mu_s, mu_w: truth in the final 95% interval",
+            "mu_s, mu_w: identifiable at the end",
+        ]
+    print("| " + " | ".join(header) + " |")
+    print("|" + "---|" * len(header))
+    for t, terrain in enumerate(terrains):
+        mine = [r for r in rows if r["terrain"] == t]
+        laps = min(r["laps"] for r in mine)
+        base = np.median([r.get("J_tot_baseline", r["J_tot"]) for r in mine])
+        cells = [f"{terrain['slope_deg']:g}", f"{terrain['mu_s']:g}", f"{terrain['mu_w']:g}"]
+        cells += [f"{laps}", f"{base:.2f}"]
+        if ga:
+            ratio = np.array([r["J_ratio"] for r in mine])
+            t_c = np.nan_to_num(np.array([r["T_c_control"] for r in mine]), nan=np.inf)
+            median_tc = np.median(t_c)
+            cover = [
+                np.mean([r[f"{n}_low"] <= terrain[n] <= r[f"{n}_high"] for r in mine])
+                for n in ("mu_s", "mu_w")
+            ]
+            ident = [np.mean([r[f"{n}_identifiable"] for r in mine]) for n in ("mu_s", "mu_w")]
+            cells += [
+                f"{np.median(ratio):.2f} ({np.max(ratio):.2f})",
+                "never" if np.isinf(median_tc) else f"{median_tc:.1f}",
+                f"{np.mean(t_c <= 150.0):.0%}",
+                f"{cover[0]:.0%}, {cover[1]:.0%}",
+                f"{ident[0]:.0%}, {ident[1]:.0%}",
+            ]
+        print("| " + " | ".join(cells) + " |")
+    if out is not None:
+        print(f"wrote {out} ({len(rows)} runs, one row each)")
+
+
 def _reproduce(args, argv) -> int:
     import dataclasses
 
@@ -334,6 +476,8 @@ def main(argv: list[str] | None = None) -> int:
             return _reproduce(args, raw)
         if args.command == "report":
             return _report(args)
+        if args.command == "sweep":
+            return _sweep(args)
         if args.command == "run":
             _validate_run(args)
             out = _run(args)

@@ -84,3 +84,74 @@ def test_nn_trains_saves_and_reloads_the_same_network(tmp_path):
         assert key in a
     assert a["train_wall_s"] > 0 and b["train_wall_s"] == 0
     assert a["completed"] and (a["J_r"], a["J_v"]) == (b["J_r"], b["J_v"])
+
+
+@pytest.mark.parametrize(
+    "args, name",
+    [
+        (["--controller", "nn"], "--controller"),
+        (["--seeds", "0"], "--seeds"),
+        (["--laps", "0"], "--laps"),
+        (["--chunk", "0"], "--chunk"),
+        (["--cores", "0"], "--cores"),
+        (["--first-seed", "-1"], "--first-seed"),
+        (["--slope", "10,75"], "--slope"),
+        (["--slope", "10,x"], "--slope"),
+        (["--mu-s", "1,-2"], "--mu-s"),
+        (["--mu-w", "inf"], "--mu-w"),
+        (["--out", "results.csv"], "--out"),
+        (["--out", "/nonexistent/dir/r.parquet"], "--out"),
+        (["--out", "pyproject.toml.parquet", "--seeds", "x"], "--seeds"),
+    ],
+)
+def test_bad_sweep_input_is_one_line_exit_2(args, name):
+    proc = _run("sweep", *args)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and name in lines[0]
+    assert "Traceback" not in proc.stderr and proc.stdout == ""
+
+
+def test_sweep_writes_one_row_per_run_and_each_is_that_single_run(tmp_path):
+    import pyarrow.parquet as pq
+
+    out = tmp_path / "sweep.parquet"
+    args = ["--controller", "baseline", "--seeds", "2", "--first-seed", "3", "--laps", "1"]
+    args += ["--slope", "30,20", "--mu-w", "1,0.6", "--cores", "2", "--out", str(out)]
+    proc = _run("sweep", *args)
+    assert proc.returncode == 0, proc.stderr
+    assert "2 device(s)" in proc.stdout and f"wrote {out}" in proc.stdout
+    rows = pq.read_table(out).to_pylist()
+    assert len(rows) == 8  # 2 slopes x 1 mu_s x 2 mu_w, x 2 seeds
+    assert {(r["slope_deg"], r["mu_w"], r["seed"]) for r in rows} == {
+        (s, m, k) for s in (30.0, 20.0) for m in (1.0, 0.6) for k in (3, 4)
+    }
+    row = next(r for r in rows if (r["slope_deg"], r["mu_w"], r["seed"]) == (20.0, 0.6, 4))
+    single = _run(
+        "run", "--controller", "baseline", "--seed", "4", "--laps", "1", "--slope", "20",
+        "--mu-w", "0.6", "--json",
+    )  # fmt: skip
+    assert single.returncode == 0, single.stderr
+    want = json.loads(single.stdout)
+    assert row["J_tot"] == pytest.approx(want["J_tot"], rel=1e-4)
+    assert row["sim_time_s"] == pytest.approx(want["sim_time_s"], abs=1e-3)
+    # an existing file is not replaced without --force, and is left as it was
+    before = out.read_bytes()
+    again = _run("sweep", *args)
+    assert again.returncode == 2 and "--force" in again.stderr
+    assert out.read_bytes() == before
+
+
+def test_sweep_of_the_learner_reports_it_beside_the_baseline():
+    args = ["--controller", "ga", "--seeds", "2", "--laps", "1", "--mu-w", "1,0.6", "--json"]
+    proc = _run("sweep", *args)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert set(out["wall_s"]) == {"baseline", "ga"} and len(out["runs"]) == 4
+    for run in out["runs"]:
+        # the ratio is the learner's J over [0, T_f] against the baseline's on that drive
+        assert run["J_ratio"] == pytest.approx(run["J_tot_full"] / run["J_tot_baseline"])
+        assert run["mu_w_low"] <= run["mu_w_hat"] <= run["mu_w_high"]
+        # the wheels slip on the paper slope: mu_w is learned within 5% in one lap
+        assert run["mu_w_identifiable"] and run["mu_w_hat"] == pytest.approx(run["mu_w"], rel=0.05)
+        assert len(run["K"]) == 6 and run["laps"] == 1

@@ -106,7 +106,7 @@ def final_result(scenario, controller, result: RunResult) -> RunResult:
     return RunResult(trace=None, metrics=result.metrics, controller_state=result.controller_state)
 
 
-def sweep(
+def compile_sweep(
     scenarios: Sequence,
     controllers: Sequence,
     seeds: Sequence[int],
@@ -117,17 +117,17 @@ def sweep(
     chunk: int = 64,
     devices: Sequence | None = None,
 ):
-    """Run every terrain (``scenarios[t]`` driven by ``controllers[t]``) with every seed.
+    """Compile the runs of every terrain (``scenarios[t]`` driven by ``controllers[t]``)
+    with every seed; returns a function of no arguments that runs them all (blocking).
 
-    Returns ``(results, wall_s)``: ``results`` is ``summary(scenario, controller,
-    result)`` of each run (a pytree of arrays; ``summary=None`` keeps the whole
-    :class:`RunResult`, trace included) with two leading axes ``(terrain, seed)``, and
-    ``wall_s`` the time of the whole batch after compilation [s]. A run's key is
-    ``jax.random.key(seed)``, as :func:`~terralearn.experiment.run.timed_simulate` uses, so
-    a run here and a single run of the same seed start from the same draws. ``steps``
-    (default: :func:`default_steps` of the first scenario) is the trace length of every run;
-    ``chunk`` runs are vmapped together on a device, and the runs are split over ``devices``
-    (default: every device JAX shows).
+    Its value is ``summary(scenario, controller, result)`` of each run (a pytree of arrays;
+    ``summary=None`` keeps the whole :class:`RunResult`, trace included) with two leading
+    axes ``(terrain, seed)``. A run's key is ``jax.random.key(seed)``, as
+    :func:`~terralearn.experiment.run.timed_simulate` uses, so a run here and a single run
+    of the same seed start from the same draws. ``steps`` (default: :func:`default_steps`
+    of the first scenario) is the trace length of every run; ``chunk`` runs are vmapped
+    together on a device, and the runs are split over ``devices`` (default: every device
+    JAX shows).
     """
     scenarios, controllers, seeds = list(scenarios), list(controllers), list(seeds)
     if len(controllers) != len(scenarios):
@@ -175,8 +175,99 @@ def sweep(
     else:
         run = jax.jit(local)
     compiled = run.lower(terrains, keys).compile()
+
+    def go():
+        out = jax.block_until_ready(compiled(terrains, keys))
+        return jax.tree.map(lambda x: x[:total].reshape((T, S) + x.shape[1:]), out)
+
+    return go
+
+
+def sweep(
+    scenarios: Sequence,
+    controllers: Sequence,
+    seeds: Sequence[int],
+    laps: int,
+    **options,
+):
+    """Run every terrain (``scenarios[t]`` driven by ``controllers[t]``) with every seed:
+    :func:`compile_sweep`, then one run. Returns ``(results, wall_s)``, the wall time of
+    the run after compilation [s]."""
+    go = compile_sweep(scenarios, controllers, seeds, laps, **options)
     start = time.perf_counter()
-    out = jax.block_until_ready(compiled(terrains, keys))
-    wall = time.perf_counter() - start
-    results = jax.tree.map(lambda x: x[:total].reshape((T, S) + x.shape[1:]), out)
-    return results, wall
+    results = go()
+    return results, time.perf_counter() - start
+
+
+def terrain_grid(slopes_deg, mu_s, mu_w) -> list[dict]:
+    """Every combination of the slopes [deg] and friction coefficients, as dicts."""
+    return [
+        {"slope_deg": float(s), "mu_s": float(a), "mu_w": float(b)}
+        for s in slopes_deg
+        for a in mu_s
+        for b in mu_w
+    ]
+
+
+def campaign(terrains: Sequence[dict], controller: str, seeds: Sequence[int], laps: int, **options):
+    """``terralearn sweep``: the paper scenario on each terrain (``slope_deg``, ``mu_s``,
+    ``mu_w``), driven by ``controller`` (``"baseline"``, or ``"ga"``: the learner with its
+    default configuration, beside the baseline on the same terrains and seeds), for every
+    seed. Returns ``(rows, walls)``: one dict per run (terrain, seed, the metrics and, for
+    the learner, its convergence times, final estimates and gains) and the wall time of
+    each batch after compilation [s]. ``options`` go to :func:`sweep`."""
+    import math
+
+    from ..learn import Learner
+    from ..scenario import Scenario
+    from .learner_run import learner_result
+    from .run import baseline_controller
+
+    scenarios = [
+        Scenario.paper().replace(slope=math.radians(t["slope_deg"]), mu_s=t["mu_s"], mu_w=t["mu_w"])
+        for t in terrains
+    ]
+    seeds = [int(s) for s in seeds]
+    baseline = [baseline_controller()] * len(scenarios)
+    base, base_wall = sweep(scenarios, baseline, seeds, laps, **options)
+    walls = {"baseline": base_wall}
+    learned = None
+    if controller == "ga":
+        learners = [Learner.for_scenario(s) for s in scenarios]
+        names = learners[0].model.names
+        learned, walls["ga"] = sweep(
+            scenarios, learners, seeds, laps, summary=learner_result, **options
+        )
+    rows = []
+    for t, terrain in enumerate(terrains):
+        for j, seed in enumerate(seeds):
+            row = {"terrain": t, **terrain, "seed": seed, **_metrics(base.metrics, t, j)}
+            rows.append(row)
+            if learned is None:
+                continue
+            baseline_j = row["J_tot"]
+            row.update({f"{k}_baseline": v for k, v in _metrics(base.metrics, t, j).items()})
+            # the learner's J over [T_c, T_f] as the paper's, and over [0, T_f] (_full)
+            row.update(_metrics(learned["metrics"], t, j))
+            full = _metrics(learned["metrics_full"], t, j)
+            row.update({f"{k}_full": full[k] for k in ("J_r", "J_v", "J_tot")})
+            row["J_ratio"] = full["J_tot"] / baseline_j if baseline_j > 0 else float("nan")
+            for key in ("T_c_dynamics", "T_c_control", "switch_time_s", "learned_fraction"):
+                row[key] = float(learned[key][t, j])
+            for i, name in enumerate(names):
+                for key, field in (("hat", "value"), ("low", "low"), ("high", "high")):
+                    row[f"{name}_{key}"] = float(learned[field][t, j, i])
+                row[f"{name}_identifiable"] = bool(learned["identifiable"][t, j, i])
+            row["K"] = np.asarray(learned["K"][t, j]).ravel().tolist()
+    return rows, walls
+
+
+def _metrics(metrics, t, j) -> dict:
+    return {
+        "laps": int(metrics.laps[t, j]),
+        "completed": bool(metrics.completed[t, j]),
+        "sim_time_s": float(metrics.sim_time_s[t, j]),
+        "J_r": float(metrics.J_r[t, j]),
+        "J_v": float(metrics.J_v[t, j]),
+        "J_tot": float(metrics.J_tot[t, j]),
+    }
