@@ -153,7 +153,9 @@ def _report(results, walls, plots, machine) -> list[str]:
         "`python -m benchmarks.throughput OUT.json`: the learner in the compiled closed loop, "
         f"vmapped over rovers, {thr[0]['steps']} control periods timed (best of 2, or one run "
         "where it takes 5 s or more) after compilation; a 10-lap experiment counted as 2,423 "
-        "periods.",
+        "periods. The `sweep` rows are `terralearn.experiment.batch.sweep` (what `terralearn "
+        "sweep` runs): the batch split over the devices and each device's share run in chunks "
+        "of vmapped rovers, one chunk after another.",
         "",
         "| learner configuration | rovers | compile [s] | wall [s] | rover-periods / s "
         "| 10-lap experiments / s |",

@@ -11,7 +11,9 @@ at the desired speed (the learner's runs take about that long), so
 Measured on the cores this process may use. ``python -m benchmarks`` starts this part with
 ``--xla_force_host_platform_device_count`` set to that number of cores, so that the CPU shows as
 that many devices; the rows named ``... sharded`` then split the batch over them (XLA runs
-the loop of one device's shard on one thread, so this is how the batch uses both cores).
+the loop of one device's shard on one thread, so this is how the batch uses both cores), and
+the rows named ``... sweep`` run :func:`~terralearn.experiment.batch.sweep`: split the same
+way, each device's share in chunks of ``CHUNK`` vmapped rovers.
 """
 
 from __future__ import annotations
@@ -43,14 +45,14 @@ def _batch(scenario, learner, steps):
 
 
 CONFIGS = {
-    "default": (LearnerConfig, (1, 64, 1024)),
+    "default": (LearnerConfig, (1, 64)),
     "paper": (LearnerConfig.paper, (1, 64, 1024)),
 }
 #: configurations also run with the batch sharded over the host devices, at these sizes
 SHARDED = {"paper": (1024,)}
 #: configurations also run through ``terralearn.experiment.batch.sweep`` (split over the
 #: host devices, each device's share in chunks of ``CHUNK`` rovers), at these sizes
-SWEPT = {"paper": (1024, 4096), "default": (1024,)}
+SWEPT = {"paper": (1024,), "default": (1024,)}
 CHUNK = 64
 
 

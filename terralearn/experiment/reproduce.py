@@ -27,19 +27,18 @@ import tempfile
 import time
 from pathlib import Path
 
-import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .._io import atomic_write
 from ..learn import Learner
+from .batch import sweep
 from .config import ExperimentConfig
 from .learner_run import learner_online_summary, learner_summary, online_step_times
 from .network_run import network_summary, train_network
-from .run import baseline_controller, default_steps, simulate, summary
+from .run import baseline_controller, summary
 
 CONTROLLERS = ("baseline", "ga", "nn")
 _PACKAGES = (
@@ -154,22 +153,11 @@ def _trace_table(controller: str, seed: int, result, step_times, learner=None) -
 
 
 def _batch(scenario, controller, seeds, laps):
-    """All seeds as one vmapped closed loop; the results and the wall time per run [s]."""
-    steps = default_steps(scenario, laps)
-    keys = jnp.stack([jax.random.key_data(jax.random.key(s)) for s in seeds])
-    laps_arr = jnp.asarray(float(laps))
-
-    @eqx.filter_jit
-    def run(keys):
-        return jax.vmap(
-            lambda k: simulate(scenario, controller, jax.random.wrap_key_data(k), laps_arr, steps)
-        )(keys)
-
-    compiled = run.lower(keys).compile()
-    start = time.perf_counter()
-    results = jax.block_until_ready(compiled(keys))
-    wall = (time.perf_counter() - start) / len(seeds)
-    return [jax.tree.map(lambda x, i=i: x[i], results) for i in range(len(seeds))], wall
+    """All seeds as one compiled batch (:func:`~terralearn.experiment.batch.sweep` of one
+    terrain, traces kept); the results and the wall time per run [s]."""
+    results, wall = sweep([scenario], [controller], seeds, laps, summary=None)
+    runs = [jax.tree.map(lambda x, i=i: x[0, i], results) for i in range(len(seeds))]
+    return runs, wall / len(seeds)
 
 
 def _jsonable(value):
