@@ -356,6 +356,7 @@ def _print_sweep(info, terrains, rows, out) -> None:
             "J ratio, median (max)",
             "T_c control [s], median",
             "in control by 150 s",
+            "mu_s, mu_w: within 5% of the truth at the end",
             "mu_s, mu_w: truth in the final 95% interval",
             "mu_s, mu_w: identifiable at the end",
         ]
@@ -376,10 +377,15 @@ def _print_sweep(info, terrains, rows, out) -> None:
                 for n in ("mu_s", "mu_w")
             ]
             ident = [np.mean([r[f"{n}_identifiable"] for r in mine]) for n in ("mu_s", "mu_w")]
+            near = [
+                np.mean([abs(r[f"{n}_hat"] - terrain[n]) <= 0.05 * terrain[n] for r in mine])
+                for n in ("mu_s", "mu_w")
+            ]
             cells += [
                 f"{np.median(ratio):.2f} ({np.max(ratio):.2f})",
                 "never" if np.isinf(median_tc) else f"{median_tc:.1f}",
                 f"{np.mean(t_c <= 150.0):.0%}",
+                f"{near[0]:.0%}, {near[1]:.0%}",
                 f"{cover[0]:.0%}, {cover[1]:.0%}",
                 f"{ident[0]:.0%}, {ident[1]:.0%}",
             ]

@@ -209,13 +209,21 @@ def terrain_grid(slopes_deg, mu_s, mu_w) -> list[dict]:
     ]
 
 
-def campaign(terrains: Sequence[dict], controller: str, seeds: Sequence[int], laps: int, **options):
+def campaign(
+    terrains: Sequence[dict],
+    controller: str,
+    seeds: Sequence[int],
+    laps: int,
+    config=None,
+    **options,
+):
     """``terralearn sweep``: the paper scenario on each terrain (``slope_deg``, ``mu_s``,
-    ``mu_w``), driven by ``controller`` (``"baseline"``, or ``"ga"``: the learner with its
-    default configuration, beside the baseline on the same terrains and seeds), for every
-    seed. Returns ``(rows, walls)``: one dict per run (terrain, seed, the metrics and, for
-    the learner, its convergence times, final estimates and gains) and the wall time of
-    each batch after compilation [s]. ``options`` go to :func:`sweep`."""
+    ``mu_w``), driven by ``controller`` (``"baseline"``, or ``"ga"``: the learner, beside
+    the baseline on the same terrains and seeds), for every seed; ``config`` is the
+    learner's (a :class:`~terralearn.learn.LearnerConfig`; default ``LearnerConfig()``).
+    Returns ``(rows, walls)``: one dict per run (terrain, seed, the metrics and, for the
+    learner, its convergence times, final estimates and gains) and the wall time of each
+    batch after compilation [s]. ``options`` go to :func:`sweep`."""
     import math
 
     from ..learn import Learner
@@ -233,7 +241,7 @@ def campaign(terrains: Sequence[dict], controller: str, seeds: Sequence[int], la
     walls = {"baseline": base_wall}
     learned = None
     if controller == "ga":
-        learners = [Learner.for_scenario(s) for s in scenarios]
+        learners = [Learner.for_scenario(s, config) for s in scenarios]
         names = learners[0].model.names
         learned, walls["ga"] = sweep(
             scenarios, learners, seeds, laps, summary=learner_result, **options

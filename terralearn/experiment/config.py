@@ -237,6 +237,11 @@ def parse(data: dict) -> ExperimentConfig:
     for size in ("dynamics_size", "control_size"):
         if learner.elite > getattr(learner, size):
             raise ConfigError(f"learner.elite: must be <= learner.{size}, got {learner.elite}")
+    if learner.interval_floor >= learner.identifiable_rel_width:
+        raise ConfigError(
+            "learner.interval_floor: must be < learner.identifiable_rel_width "
+            f"({learner.identifiable_rel_width}), got {learner.interval_floor}"
+        )
     return config
 
 

@@ -107,6 +107,13 @@ class LearnerConfig(eqx.Module):
         (1.27 against 0.49 m at worst, medians over ten seeds).
     identifiable_rel_width : a coefficient is identifiable when its 95% interval's
         half-width is at most this fraction of its value.
+    interval_floor : the smallest half-width of a reported 95% interval, as a fraction of the
+        coefficient's value (0.005). The residual statistics see the noise of the predicted
+        poses but not the error that the estimated start states put into the regression
+        (errors in variables): on a sweep of eight terrains (``terralearn sweep``) the
+        identifiable coefficients ended 0.07% off the truth (median) with intervals of
+        +-0.16-0.22%, and on one terrain the truth lay outside 7 of 16 seeds' intervals of
+        both coefficients (docs/learner.md section 4). 0 reports the statistics alone.
     evidence_forgetting : per-step forgetting factor of the accumulated evidence (0.995:
         a memory of about 40 s), so that early linearisations far from the truth fade;
         gated by excitation (the evidence fades only as fast as new information arrives).
@@ -211,6 +218,7 @@ class LearnerConfig(eqx.Module):
     stall_time: float = 0.0
     stall_speed: float = 0.25
     identifiable_rel_width: float = 0.05
+    interval_floor: float = 0.005
     evidence_forgetting: float = 0.995
     evidence_weight: float = 1.0
     evidence_unexcited_rate: float = 0.1
@@ -460,6 +468,10 @@ class Learner(eqx.Module):
             raise ValueError(f"control_horizon: {config.control_horizon}; must be at least 1")
         if not 0.0 <= float(config.stall_speed) < 1.0:
             raise ValueError(f"stall_speed: {config.stall_speed}; must be in [0, 1)")
+        if not 0.0 <= float(config.interval_floor) < float(config.identifiable_rel_width):
+            raise ValueError(
+                f"interval_floor: {config.interval_floor}; must be in [0, identifiable_rel_width)"
+            )
         if config.fallback_rule not in ("threshold", "compare"):
             raise ValueError(
                 f"fallback_rule: {config.fallback_rule!r} is not 'threshold' or 'compare'"
@@ -668,8 +680,11 @@ class Learner(eqx.Module):
         theta = cov @ b
         robust_var = robust_variance(cov, state.located_products)
         std = jnp.sqrt(jnp.maximum(jnp.maximum(jnp.diagonal(cov), robust_var), 0.0))
-        half = t_quantile(state.located_count - 1.0) * std
         scale = jnp.maximum(jnp.abs(theta), 1e-3)
+        # never narrower than the floor: the start states' errors, which the residuals miss
+        half = jnp.maximum(
+            t_quantile(state.located_count - 1.0) * std, self.config.interval_floor * scale
+        )
         inside = (theta >= self.model.lower) & (theta <= self.model.upper)
         identifiable = (half <= self.config.identifiable_rel_width * scale) & (
             state.residual_count > D

@@ -445,3 +445,29 @@ def test_the_on_device_summary_of_a_run_is_the_host_one(icy_run):
         )
         assert bool(device["identifiable"][i]) == host[f"{name}_identifiable"]
     np.testing.assert_allclose(device["K"], host["K"], rtol=1e-6)
+
+
+def test_a_reported_interval_is_never_narrower_than_the_floor(icy_run):
+    scenario, learner, result = icy_run
+    state = result.controller_state
+    floor = learner.config.interval_floor
+    est = learner.estimates(state)
+    bare_learner = eqx.tree_at(
+        lambda l: l.config, learner, dataclasses.replace(learner.config, interval_floor=0.0)
+    )
+    bare = bare_learner.estimates(state)
+    ident = np.asarray(est.identifiable)
+    assert ident[1] and floor > 0  # mu_w on the icy drive
+    value, low, high = (np.asarray(x) for x in (est.value, est.low, est.high))
+    assert np.all(high[ident] - value[ident] >= floor * value[ident] * (1 - 1e-4))
+    assert np.all(value[ident] - low[ident] >= floor * value[ident] * (1 - 1e-4))
+    # the floor widens the interval only: the value and what is identifiable do not move
+    np.testing.assert_array_equal(np.asarray(bare.identifiable), ident)
+    np.testing.assert_allclose(bare.value, est.value)
+    assert np.all(np.asarray(bare.low) >= low - 1e-7) and np.all(
+        np.asarray(bare.high) <= high + 1e-7
+    )
+    # on this drive the statistics alone claim less than the floor (what made it needed)
+    assert float(bare.high[1] - bare.low[1]) < float(high[1] - low[1])
+    with pytest.raises(ValueError, match="interval_floor"):
+        Learner.for_scenario(scenario, LearnerConfig(interval_floor=0.05))
