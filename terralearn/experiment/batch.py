@@ -36,8 +36,9 @@ from .run import RunResult, default_steps, simulate
 
 def use_cpu_cores(cores: int | None = None) -> int:
     """Show ``cores`` CPU cores (default: all this process may use) as that many JAX
-    devices, so that :func:`sweep` splits its runs over them. Takes effect only before JAX
-    has started its CPU backend (call it first); returns the number of devices set."""
+    devices, so that :func:`sweep` splits its runs over them. Call it before anything runs
+    on JAX (JAX raises ``RuntimeError`` once its CPU backend has started); returns the
+    number of devices set."""
     n = cores or len(os.sched_getaffinity(0))
     jax.config.update("jax_num_cpu_devices", n)
     return n

@@ -111,9 +111,10 @@ class LearnerConfig(eqx.Module):
         coefficient's value (0.005). The residual statistics see the noise of the predicted
         poses but not the error that the estimated start states put into the regression
         (errors in variables): on a sweep of eight terrains (``terralearn sweep``) the
-        identifiable coefficients ended 0.07% off the truth (median) with intervals of
-        +-0.16-0.22%, and on one terrain the truth lay outside 7 of 16 seeds' intervals of
-        both coefficients (docs/learner.md section 4). 0 reports the statistics alone.
+        identifiable coefficients ended 0.07% off the truth (median, 0.44% at the 95th
+        percentile), and on one terrain intervals of +-0.16% and +-0.22% (medians) missed the
+        truth on 7 of 16 seeds for both coefficients (``docs/sweep.md``). 0 reports the
+        statistics alone.
     evidence_forgetting : per-step forgetting factor of the accumulated evidence (0.995:
         a memory of about 40 s), so that early linearisations far from the truth fade;
         gated by excitation (the evidence fades only as fast as new information arrives).
@@ -680,28 +681,30 @@ class Learner(eqx.Module):
         theta = cov @ b
         robust_var = robust_variance(cov, state.located_products)
         std = jnp.sqrt(jnp.maximum(jnp.maximum(jnp.diagonal(cov), robust_var), 0.0))
+        half = t_quantile(state.located_count - 1.0) * std
         scale = jnp.maximum(jnp.abs(theta), 1e-3)
-        # never narrower than the floor: the start states' errors, which the residuals miss
-        half = jnp.maximum(
-            t_quantile(state.located_count - 1.0) * std, self.config.interval_floor * scale
-        )
         inside = (theta >= self.model.lower) & (theta <= self.model.upper)
         identifiable = (half <= self.config.identifiable_rel_width * scale) & (
             state.residual_count > D
         )
         identifiable &= inside
         ga = state.dynamics.best
+        # the reported interval is never narrower than the floor (the start states' errors,
+        # which the residual statistics miss); the value and the identifiability test use the
+        # statistics' own width, so that nothing the learner does depends on the floor (below
+        # identifiable_rel_width, the floor cannot change the test anyway)
+        shown = jnp.maximum(half, self.config.interval_floor * scale)
         if self.config.range_test:
             # not identifiable: the GA's best, held to the located interval (the located
             # steps each bracket the coefficient, so a best outside is contradicted there)
             value = jnp.where(identifiable, theta, jnp.clip(ga, theta - half, theta + half))
-            low, high = theta - half, theta + half
+            low, high = theta - shown, theta + shown
         else:
             # not identifiable: the curvature interval (from every step, one-sided ones
             # too) widened to hold the GA's best
             value = jnp.where(identifiable, theta, ga)
-            low = jnp.where(identifiable, theta - half, jnp.minimum(theta - half, ga))
-            high = jnp.where(identifiable, theta + half, jnp.maximum(theta + half, ga))
+            low = jnp.where(identifiable, theta - shown, jnp.minimum(theta - shown, ga))
+            high = jnp.where(identifiable, theta + shown, jnp.maximum(theta + shown, ga))
         # the whole range where the solution left the bounds
         low = jnp.clip(jnp.where(inside, low, self.model.lower), self.model.lower, self.model.upper)
         high = jnp.clip(
