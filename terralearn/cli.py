@@ -70,9 +70,15 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--seeds", type=_integer, default=10, help="seeds per terrain (default 10)")
     sw.add_argument("--first-seed", type=_integer, default=0, help="the first seed (default 0)")
     sw.add_argument("--laps", type=_integer, default=10, help="laps per run (>= 1)")
-    sw.add_argument("--slope", type=_finite_list, default=[30.0], help="slopes [deg], a,b,...")
-    sw.add_argument("--mu-s", type=_finite_list, default=[5.0], help="mu_s values, a,b,...")
-    sw.add_argument("--mu-w", type=_finite_list, default=[1.0], help="mu_w values, a,b,...")
+    sw.add_argument("--slope", type=_finite_list, help="slopes [deg], a,b,... (default 30)")
+    sw.add_argument("--mu-s", type=_finite_list, help="mu_s values, a,b,... (default 5)")
+    sw.add_argument("--mu-w", type=_finite_list, help="mu_w values, a,b,... (default 1)")
+    sw.add_argument(
+        "--config",
+        metavar="FILE.toml",
+        help="a reproduce configuration: its [scenario], [baseline] and [learner] tables (the"
+        " grid replaces the terrain; [run] and [network] do not apply)",
+    )
     sw.add_argument("--chunk", type=_integer, default=64, help="runs vmapped together (64)")
     sw.add_argument("--cores", type=_integer, help="CPU cores to use (default: all usable)")
     sw.add_argument("--out", metavar="FILE.parquet", help="write one row per run here")
@@ -280,11 +286,11 @@ def _validate_sweep(args) -> None:
         raise UsageError(f"argument --first-seed: must be >= 0, got {args.first_seed}")
     if args.cores is not None and args.cores < 1:
         raise UsageError(f"argument --cores: must be >= 1, got {args.cores}")
-    bad = [v for v in args.slope if not 0.0 <= v < 60.0]
+    bad = [v for v in args.slope or () if not 0.0 <= v < 60.0]
     if bad:
         raise UsageError(f"argument --slope: must be in [0, 60) degrees, got {bad[0]}")
     for flag, values in (("--mu-s", args.mu_s), ("--mu-w", args.mu_w)):
-        bad = [v for v in values if v < 0.0]
+        bad = [v for v in values or () if v < 0.0]
         if bad:
             raise UsageError(f"argument {flag}: must be >= 0, got {bad[0]}")
     if args.out is not None:
@@ -301,13 +307,36 @@ def _sweep(args) -> int:
     _validate_sweep(args)
     import jax
 
+    from .experiment import config as experiment_config
     from .experiment.batch import campaign, terrain_grid, use_cpu_cores
 
     cores = use_cpu_cores(args.cores)  # before anything starts JAX's CPU backend
+    try:
+        config = (
+            experiment_config.load(args.config)
+            if args.config
+            else experiment_config.ExperimentConfig()
+        )
+    except experiment_config.ConfigError as error:
+        raise UsageError(f"config: {error}" if args.config else str(error)) from None
     _enable_compilation_cache()
-    terrains = terrain_grid(args.slope, args.mu_s, args.mu_w)
+    terrain = config.scenario.terrain  # float32 leaves: rounded back to what a user wrote
+    terrains = terrain_grid(
+        args.slope or [round(math.degrees(float(terrain.slope)), 4)],
+        args.mu_s or [round(float(terrain.mu_s), 6)],
+        args.mu_w or [round(float(terrain.mu_w), 6)],
+    )
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
-    rows, walls = campaign(terrains, args.controller, seeds, args.laps, chunk=args.chunk)
+    rows, walls = campaign(
+        terrains,
+        args.controller,
+        seeds,
+        args.laps,
+        config=config.learner,
+        scenario=config.scenario,
+        baseline=config.baseline,
+        chunk=args.chunk,
+    )
     if args.out is not None:
         import io
 
@@ -321,6 +350,7 @@ def _sweep(args) -> int:
         atomic_write(args.out, buffer.getvalue())
     info = {
         "controller": args.controller,
+        "config": args.config,
         "terrains": len(terrains),
         "seeds": seeds,
         "laps": args.laps,

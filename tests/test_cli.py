@@ -140,6 +140,19 @@ def test_sweep_writes_one_row_per_run_and_each_is_that_single_run(tmp_path):
     again = _run("sweep", *args)
     assert again.returncode == 2 and "--force" in again.stderr
     assert out.read_bytes() == before
+    # the terrain of a configuration file where the grid does not set it
+    config = tmp_path / "c.toml"
+    config.write_text("[scenario]\nslope_deg = 20.0\nmu_w = 0.6\n")
+    flags = ["--controller", "baseline", "--seeds", "1", "--first-seed", "4", "--laps", "1"]
+    from_file = _run("sweep", *flags, "--config", str(config), "--json")
+    assert from_file.returncode == 0, from_file.stderr
+    (run,) = json.loads(from_file.stdout)["runs"]
+    assert (run["slope_deg"], run["mu_s"], run["mu_w"]) == (20.0, 5.0, 0.6)
+    assert run["J_tot"] == pytest.approx(want["J_tot"], rel=1e-4)
+    config.write_text("[learner]\ninterval_floor = 0.05\n")
+    refused = _run("sweep", *flags, "--config", str(config))
+    assert refused.returncode == 2 and "learner.interval_floor" in refused.stderr
+    assert len(refused.stderr.strip().splitlines()) == 1
 
 
 def test_sweep_of_the_learner_reports_it_beside_the_baseline():

@@ -216,12 +216,16 @@ def campaign(
     seeds: Sequence[int],
     laps: int,
     config=None,
+    scenario=None,
+    baseline=None,
     **options,
 ):
     """``terralearn sweep``: the paper scenario on each terrain (``slope_deg``, ``mu_s``,
     ``mu_w``), driven by ``controller`` (``"baseline"``, or ``"ga"``: the learner, beside
     the baseline on the same terrains and seeds), for every seed; ``config`` is the
-    learner's (a :class:`~terralearn.learn.LearnerConfig`; default ``LearnerConfig()``).
+    learner's (a :class:`~terralearn.learn.LearnerConfig`; default ``LearnerConfig()``),
+    ``scenario`` the scenario whose terrain the grid replaces (default the paper's) and
+    ``baseline`` the baseline's parameters (default ``BaselineParams()``).
     Returns ``(rows, walls)``: one dict per run (terrain, seed, the metrics and, for the
     learner, its convergence times, final estimates and gains) and the wall time of each
     batch after compilation [s]. ``options`` go to :func:`sweep`."""
@@ -232,17 +236,18 @@ def campaign(
     from .learner_run import learner_result
     from .run import baseline_controller
 
+    base_scenario = Scenario.paper() if scenario is None else scenario
     scenarios = [
-        Scenario.paper().replace(slope=math.radians(t["slope_deg"]), mu_s=t["mu_s"], mu_w=t["mu_w"])
+        base_scenario.replace(slope=math.radians(t["slope_deg"]), mu_s=t["mu_s"], mu_w=t["mu_w"])
         for t in terrains
     ]
     seeds = [int(s) for s in seeds]
-    baseline = [baseline_controller()] * len(scenarios)
-    base, base_wall = sweep(scenarios, baseline, seeds, laps, **options)
+    baselines = [baseline_controller(baseline)] * len(scenarios)
+    base, base_wall = sweep(scenarios, baselines, seeds, laps, **options)
     walls = {"baseline": base_wall}
     learned = None
     if controller == "ga":
-        learners = [Learner.for_scenario(s, config) for s in scenarios]
+        learners = [Learner.for_scenario(s, config, baseline=baseline) for s in scenarios]
         names = learners[0].model.names
         learned, walls["ga"] = sweep(
             scenarios, learners, seeds, laps, summary=learner_result, **options
