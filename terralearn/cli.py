@@ -74,6 +74,11 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--mu-s", type=_finite_list, help="mu_s values, a,b,... (default 5)")
     sw.add_argument("--mu-w", type=_finite_list, help="mu_w values, a,b,... (default 1)")
     sw.add_argument(
+        "--learner",
+        default="default",
+        help="the learner's configuration: default, or paper (LearnerConfig.paper(): Table 2)",
+    )
+    sw.add_argument(
         "--config",
         metavar="FILE.toml",
         help="a reproduce configuration: its [scenario], [baseline] and [learner] tables (the"
@@ -284,6 +289,11 @@ def _validate_sweep(args) -> None:
             raise UsageError(f"argument {flag}: must be >= 1, got {value}")
     if args.first_seed < 0:
         raise UsageError(f"argument --first-seed: must be >= 0, got {args.first_seed}")
+    if args.learner not in ("default", "paper"):
+        raise UsageError(
+            f"argument --learner: unknown configuration {args.learner!r} (choose from default,"
+            " paper)"
+        )
     if args.cores is not None and args.cores < 1:
         raise UsageError(f"argument --cores: must be >= 1, got {args.cores}")
     bad = [v for v in args.slope or () if not 0.0 <= v < 60.0]
@@ -319,6 +329,19 @@ def _sweep(args) -> int:
         )
     except experiment_config.ConfigError as error:
         raise UsageError(f"config: {error}" if args.config else str(error)) from None
+    learner = config.learner
+    if args.learner == "paper":
+        import tomllib
+
+        from .learn import LearnerConfig
+
+        if args.config:
+            with open(args.config, "rb") as f:
+                if "learner" in tomllib.load(f):
+                    raise UsageError(
+                        "argument --learner: paper, but --config has a [learner] table"
+                    )
+        learner = LearnerConfig.paper()
     _enable_compilation_cache()
     terrain = config.scenario.terrain  # float32 leaves: rounded back to what a user wrote
     terrains = terrain_grid(
@@ -332,7 +355,7 @@ def _sweep(args) -> int:
         args.controller,
         seeds,
         args.laps,
-        config=config.learner,
+        config=learner,
         scenario=config.scenario,
         baseline=config.baseline,
         chunk=args.chunk,
@@ -351,6 +374,7 @@ def _sweep(args) -> int:
     info = {
         "controller": args.controller,
         "config": args.config,
+        "learner": args.learner,
         "terrains": len(terrains),
         "seeds": seeds,
         "laps": args.laps,
@@ -375,7 +399,9 @@ def _print_sweep(info, terrains, rows, out) -> None:
         f"{k} {w:.1f} s ({info['runs_per_s'][k]:.2f} runs/s)" for k, w in info["wall_s"].items()
     )
     print(
-        f"terralearn sweep: controller={info['controller']} {info['terrains']} terrain(s) x "
+        f"terralearn sweep: controller={info['controller']}"
+        + (f" learner={info['learner']}" if info["controller"] == "ga" else "")
+        + f" {info['terrains']} terrain(s) x "
         f"{len(info['seeds'])} seed(s) x {info['laps']} lap(s), {info['devices']} device(s), "
         f"chunks of {info['chunk']}; after compilation: {walls}"
     )

@@ -90,6 +90,7 @@ def test_nn_trains_saves_and_reloads_the_same_network(tmp_path):
     "args, name",
     [
         (["--controller", "nn"], "--controller"),
+        (["--learner", "fast"], "--learner"),
         (["--seeds", "0"], "--seeds"),
         (["--laps", "0"], "--laps"),
         (["--chunk", "0"], "--chunk"),
