@@ -10,10 +10,11 @@
 * **Runs are split over the devices** (:func:`jax.shard_map`, one shard per device; on the
   CPU every core can show as a device, see :func:`use_cpu_cores`).
 * **Within a device, in chunks** (``jax.lax.map`` with ``batch_size``): each chunk is a vmap
-  of ``chunk`` runs, and the chunks run one after another. On the CPU a batch much larger
-  than a few hundred rows is bound by memory traffic between the stepper's kernels, so a
-  chunk keeps each kernel's arrays in cache (``benchmarks/RESULTS.md``, throughput); and a
-  chunk stops when its own runs reach their laps, not when the slowest run of the batch does.
+  of ``chunk`` runs, and the chunks run one after another. On the CPU a vmap of a few
+  hundred runs was measured faster per run than one of thousands, likely the stepper's
+  kernels outgrowing the cache (``docs/learner.md`` section 12; 1.0-1.3x against one vmap
+  of 1,024 runs); and a chunk stops when its own runs reach their laps, not when the
+  slowest run of the batch does.
 
 A run's result is reduced on the device by ``summary`` before it leaves the map (by
 default the metrics and the final controller state, not the per-step trace), so a campaign
