@@ -278,6 +278,17 @@ def _finite_or_none(value):
     return value
 
 
+def _load_config(path):
+    """The experiment configuration of ``--config`` (the defaults without one); a bad file
+    or key is a :class:`UsageError` naming it."""
+    from .experiment import config as experiment_config
+
+    try:
+        return experiment_config.load(path) if path else experiment_config.ExperimentConfig()
+    except experiment_config.ConfigError as error:
+        raise UsageError(f"config: {error}" if path else str(error)) from None
+
+
 def _validate_sweep(args) -> None:
     if args.controller not in ("baseline", "ga"):
         raise UsageError(
@@ -317,18 +328,10 @@ def _sweep(args) -> int:
     _validate_sweep(args)
     import jax
 
-    from .experiment import config as experiment_config
     from .experiment.batch import campaign, terrain_grid, use_cpu_cores
 
     cores = use_cpu_cores(args.cores)  # before anything starts JAX's CPU backend
-    try:
-        config = (
-            experiment_config.load(args.config)
-            if args.config
-            else experiment_config.ExperimentConfig()
-        )
-    except experiment_config.ConfigError as error:
-        raise UsageError(f"config: {error}" if args.config else str(error)) from None
+    config = _load_config(args.config)
     learner = config.learner
     if args.learner == "paper":
         import tomllib
@@ -453,19 +456,10 @@ def _print_sweep(info, terrains, rows, out) -> None:
 def _reproduce(args, argv) -> int:
     import dataclasses
 
-    from .experiment import config as experiment_config
-
     for flag, value in (("--seeds", args.seeds), ("--laps", args.laps)):
         if value is not None and value < 1:
             raise UsageError(f"argument {flag}: must be >= 1, got {value}")
-    try:
-        config = (
-            experiment_config.load(args.config)
-            if args.config
-            else experiment_config.ExperimentConfig()
-        )
-    except experiment_config.ConfigError as error:
-        raise UsageError(f"config: {error}" if args.config else str(error)) from None
+    config = _load_config(args.config)
     run = config.run
     if args.seeds is not None:
         run = dataclasses.replace(run, seeds=args.seeds)
