@@ -94,7 +94,7 @@ def _plots(latency, throughput, out_dir: Path) -> list[str]:
 
 
 def _report(results, walls, plots, machine) -> list[str]:
-    from .identification import DRIVES, worst_ratio
+    from .identification import DRIVES, LEARNER_ROW, worst_ratio
     from .identification import summary as identification_summary
     from .identification import table as identification_table
 
@@ -193,7 +193,7 @@ def _report(results, walls, plots, machine) -> list[str]:
         "",
         *identification_table(ide),
         "",
-        "GA against the peers, `mu_w` RMS error: " + identification_summary(ide),
+        "terralearn against the peers, `mu_w` RMS error: " + identification_summary(ide),
         "",
         "Target: the GA's `mu_w` error within 2x of the best peer's at every data length and "
         "noise level. "
@@ -203,13 +203,17 @@ def _report(results, walls, plots, machine) -> list[str]:
             for label, name in (
                 ("The learner's dynamics population", "terralearn Population (GA)"),
                 ("with the success rule", "terralearn Population (GA), success rule"),
+                ("the learner itself, online", LEARNER_ROW),
             )
         )
         + ". Without the success rule (`Population.step_adaptation`, `docs/learner.md` "
         "section 7) the elite contract faster than the population descends, and it stalls "
         "on some drives; the rule widens the mutation while the children keep beating the "
         "elite. The learner keeps it off: its challengers (section 4 there) carry its "
-        "dynamics search, and the rule made its identification worse.",
+        "dynamics search, and the rule made its identification worse. The learner's own row "
+        "is the whole learner run online on each drive (one pass, in order, the baseline "
+        "driving as logged: what a rover reports after that much driving); it does not "
+        "minimise this objective, and its wall time is its per-period calls up to there.",
         "",
         "## 4. Memory over a one-hour online run (one core)",
         "",

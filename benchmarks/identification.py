@@ -17,7 +17,13 @@ information (the bounds ``[0, 20]^2``; ``least_squares`` and CMA start at their 
   settings, one uniform random member injected per generation), 50 generations of 8;
 * ``scipy.optimize.least_squares`` (trust-region reflective, Jacobian by JAX);
 * pycma's CMA-ES (``cma``), population 8, 400 evaluations at most;
-* evosax's CMA-ES, population 8, 50 generations.
+* evosax's CMA-ES, population 8, 50 generations;
+* and, beside them, terralearn's learner itself, online: the drive's measurements replayed
+  through the rover's API (:meth:`OnlineLearner.compiled_step`, one call per control
+  period, the baseline driving as logged), its reported estimate after the last step of each
+  data length. It does not minimise this objective: it sees each step once, in order, and
+  its estimate is its located evidence (``docs/learner.md`` section 4) with the GA's best
+  as linearisation point, so the row compares what a rover would report by then.
 
 Beside them the Cramer-Rao bound of the same data: ``sqrt(diag((J^T Sigma^-1 J)^-1))``
 at the true coefficients, with ``Sigma`` the per-component residual variance at the truth
@@ -59,7 +65,8 @@ SUCCESS_RULE_DAMPING = 2.0  # Population.step_adaptation of the second GA row
 
 def logged_drive(noise_factor: float, seconds: float, seed: int = 0):
     """Baseline drive on the paper scenario with the pose noise scaled by
-    ``noise_factor``: estimator states ``(T, 6)``, applied actions ``(T, 2)``, scenario."""
+    ``noise_factor``: estimator states ``(T, 6)``, applied actions ``(T, 2)``, scenario,
+    and the raw measurements ``(T, 3)`` (for the learner's own online pass)."""
     base = Scenario.paper()
     noise = base.noise
     noise = type(noise)(
@@ -76,7 +83,13 @@ def logged_drive(noise_factor: float, seconds: float, seed: int = 0):
     result = simulate(
         scenario, baseline_controller(), jax.random.key(seed), jnp.asarray(100.0), steps
     )
-    return np.asarray(result.trace.estimate), np.asarray(result.trace.action), scenario
+    trace = result.trace
+    return (
+        np.asarray(trace.estimate),
+        np.asarray(trace.action),
+        scenario,
+        np.asarray(trace.measurement),
+    )
 
 
 class Objective:
@@ -296,6 +309,64 @@ def _compile(objective, data, keys):
     jax.block_until_ready(generation(generation(init(keys), keys, data), keys, data))
 
 
+LEARNER_ROW = "terralearn learner, online"
+
+
+@functools.cache
+def _online_step():
+    """``OnlineLearner.init`` and ``.step`` with the learner as an argument: one compilation
+    for both noise levels (their noise and estimator differ in value only, passed as
+    arrays), at the price of flattening the learner at each call (about 0.1 ms,
+    ``docs/learner.md`` section 12)."""
+    import equinox as eqx
+
+    step = eqx.filter_jit(lambda online, state, z, t: online.step(state, z, t))
+    return eqx.filter_jit(lambda online, key, z: online.init(key, z)), step
+
+
+def _learner_pass(logs, durations):
+    """terralearn's learner itself, as a rover runs it: each drive's measurements replayed
+    through :meth:`OnlineLearner.step`, one call per control period, with the learned
+    policy never acting (``min_learning_time = inf``), so that the learner's estimator and
+    baseline reproduce the logged states and actions. One pass over the data, in order, as
+    it arrives: the reported estimate (``Estimates.value``: the located evidence where
+    identifiable, else the GA's best held to its interval) after the step that brings the
+    last transition of each data length, and the wall time of the calls up to there (all
+    drives, one after another; compilation apart). Returns ``{seconds: (thetas (drives, 2),
+    wall_s)}``."""
+    from terralearn.experiment.learner_run import OnlineLearner
+
+    scenario = logs[0][2]
+    scenario = scenario.replace(  # traced, not static: one compilation for every noise level
+        noise=jax.tree.map(jnp.asarray, scenario.noise),
+        estimator=jax.tree.map(jnp.asarray, scenario.estimator),
+    )
+    config = LearnerConfig(min_learning_time=float("inf"))
+    online = OnlineLearner(learner=Learner.for_scenario(scenario, config), scenario=scenario)
+    init, step = (functools.partial(f, online) for f in _online_step())
+    dt = float(scenario.dt)
+    # the data of `seconds` end at the estimate of step transitions + 1 (Objective.data)
+    last = {s: int(round(s / dt)) + 1 for s in durations}
+    thetas = {s: [] for s in durations}
+    walls = dict.fromkeys(durations, 0.0)
+    warm = init(jax.random.key(0), logs[0][3][0])
+    warm, _, _ = step(warm, logs[0][3][0], np.float32(0.0))
+    jax.block_until_ready(step(warm, logs[0][3][1], np.float32(dt)))  # compiled, apart
+    for d, (_, _, _, measurements) in enumerate(logs):
+        state = init(jax.random.key(d), measurements[0])
+        elapsed = 0.0
+        for k in range(max(last.values()) + 1):
+            start = time.perf_counter()
+            state, action, info = step(state, measurements[k], np.float32(k * dt))
+            jax.block_until_ready(action)
+            elapsed += time.perf_counter() - start
+            for s, index in last.items():
+                if k == index:
+                    thetas[s].append(np.asarray(info.estimates.value, float))
+                    walls[s] += elapsed
+    return {s: (np.asarray(thetas[s]), walls[s]) for s in durations}
+
+
 METHODS = (
     ("terralearn Population (GA)", _terralearn_ga),
     (
@@ -323,10 +394,11 @@ def run(noise_factors=(1.0, 10.0), durations=DURATIONS, drives: int = DRIVES, se
     keys = jax.random.split(jax.random.key(seed), drives)
     rows = []
     for factor in noise_factors:
+        learner = _learner_pass(logs[factor], durations)
         for seconds in durations:
             transitions = int(round(seconds / float(logs[factor][0][2].dt)))
             data = Objective.stack(
-                [Objective.data(sc, est, act, transitions) for est, act, sc in logs[factor]]
+                [Objective.data(sc, est, act, transitions) for est, act, sc, _ in logs[factor]]
             )
             crb = np.array(
                 [cramer_rao(objective, Objective.drive(data, d), TRUTH) for d in range(drives)]
@@ -338,10 +410,14 @@ def run(noise_factors=(1.0, 10.0), durations=DURATIONS, drives: int = DRIVES, se
             )
             if factor == noise_factors[0]:
                 _compile(objective, data, keys)  # the same shapes at every noise level
-            for name, method in METHODS:
+            methods = [*METHODS, (LEARNER_ROW, None)]
+            for name, method in methods:
                 start = time.perf_counter()
-                thetas = np.asarray(method(objective, data, keys), float)
-                wall = time.perf_counter() - start
+                if method is None:  # measured in its own pass above
+                    thetas, wall = learner[seconds]
+                else:
+                    thetas = np.asarray(method(objective, data, keys), float)
+                    wall = time.perf_counter() - start
                 error = np.abs(thetas - TRUTH) / TRUTH  # (drives, 2)
                 rms = np.sqrt(np.mean(error**2, axis=0))
                 q = _q(objective, thetas, data)
@@ -367,6 +443,13 @@ def _groups(rows):
         yield factor, seconds, bound, ours, peers
 
 
+_LABELS = {
+    "terralearn Population (GA)": "GA",
+    "terralearn Population (GA), success rule": "GA, success rule",
+    LEARNER_ROW: "learner, online",
+}
+
+
 def summary(rows) -> str:
     """How each GA row's ``mu_w`` error (root mean square over the drives) compares with
     the best peer's, with the peer that found the lowest mean ``Q``, and with the bound, at
@@ -377,7 +460,7 @@ def summary(rows) -> str:
         lowest = min(peers, key=lambda r: r[6])
         noise = "Table 1" if factor == 1 else f"{factor:g}x"
         ratios = ", ".join(
-            f"{'GA, ' + r[2].split(', ')[-1] if ', ' in r[2] else 'GA'}: "
+            f"{_LABELS.get(r[2], r[2])}: "
             f"{r[4] / best[4]:.2f}x / {r[4] / lowest[4]:.2f}x / {r[4] / bound[4]:.2f}x"
             for r in ours
         )
@@ -385,9 +468,8 @@ def summary(rows) -> str:
             f"{noise}, {seconds:g} s (best peer {best[2]}, lowest-Q peer {lowest[2]}): {ratios}"
         )
     return (
-        "the GA's error over the best peer's / over the lowest-Q peer's / over the bound; "
-        + "; ".join(parts)
-        + "."
+        "terralearn's error over the best peer's / over the lowest-Q peer's / over the "
+        "bound; " + "; ".join(parts) + "."
     )
 
 

@@ -142,7 +142,10 @@ def point_at(track: Track, arc: Scalar) -> tuple[Point, Point]:
     """Point and unit tangent at arc length ``arc`` [m] (wrapped onto one lap)."""
     start, delta, seg_len = _segments(track)
     s = jnp.mod(arc, track.length)
-    i = jnp.clip(jnp.searchsorted(track.arc, s, side="right") - 1, 0, start.shape[0] - 1)
+    # compare_all: one vectorised comparison over the vertices; the default binary search
+    # lowers to a rolled loop of small kernels on the CPU (same index, exact integers)
+    i = jnp.searchsorted(track.arc, s, side="right", method="compare_all") - 1
+    i = jnp.clip(i, 0, start.shape[0] - 1)
     t = (s - track.arc[i]) / seg_len[i]
     return start[i] + t * delta[i], delta[i] / seg_len[i]
 

@@ -242,6 +242,10 @@ def parse(data: dict) -> ExperimentConfig:
             "learner.interval_floor: must be < learner.identifiable_rel_width "
             f"({learner.identifiable_rel_width}), got {learner.interval_floor}"
         )
+    if not learner.innovation_gate > 0:
+        raise ConfigError(
+            f"learner.innovation_gate: must be > 0 (inf: off), got {learner.innovation_gate}"
+        )
     return config
 
 

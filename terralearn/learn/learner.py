@@ -170,6 +170,12 @@ class LearnerConfig(eqx.Module):
         the local curvature there is one-sided and, added to the evidence as a quadratic,
         gives a narrow interval at the threshold instead of the truth's lower bound
         (docs/learner.md section 4).
+    innovation_gate : with ``range_test``: Huber's threshold ``k`` on the normalised
+        innovation of each located step (3; ``inf`` disables). A step whose residual, predicted
+        at the located estimate so far, lies more than ``k`` of its predicted standard
+        deviations out is added with the weight ``k / |z|`` instead of 1 (``docs/learner.md``
+        section 4): on one sweep run a single step, linearised at a GA best 10% low, moved an
+        identifiable ``mu_w`` 9% off the truth (``docs/sweep.md``).
     evidence_weight : weight of the accumulated evidence (its Gauss-Newton quadratic)
         beside the window errors in the window fitness.
     generations_per_step : GA generations per control period (1, the paper's); further
@@ -232,6 +238,7 @@ class LearnerConfig(eqx.Module):
     range_test: bool = eqx.field(static=True, default=True)
     range_factor: float = 2.0
     range_margin: float = 1.0
+    innovation_gate: float = 3.0
     gain_smoothing_time: float = 0.0
 
     @classmethod
@@ -473,6 +480,8 @@ class Learner(eqx.Module):
             raise ValueError(
                 f"interval_floor: {config.interval_floor}; must be in [0, identifiable_rel_width)"
             )
+        if not float(config.innovation_gate) > 0.0:
+            raise ValueError(f"innovation_gate: {config.innovation_gate}; must be > 0 (inf: off)")
         if config.fallback_rule not in ("threshold", "compare"):
             raise ValueError(
                 f"fallback_rule: {config.fallback_rule!r} is not 'threshold' or 'compare'"
@@ -656,6 +665,29 @@ class Learner(eqx.Module):
         A = jnp.sum(information, axis=0) + jnp.diag(prior_precision)
         b = jnp.sum(gradient, axis=0) + prior_precision * prior_mean
         return A, b
+
+    def _innovation_weight(self, state: LearnerState, J, r, center):
+        """Square root of the innovation gate's weight on each residual component of this
+        step's located evidence (whitened ``J`` (C, D), masked to the located coefficients,
+        and residual ``r`` (C,), linearised at ``center``): Huber's weight
+        ``min(1, k / |z_c|)`` on the normalised innovation ``z_c = e_c / sqrt(S_c)``, with
+        ``e_c = r_c + J_c (theta - center)`` the step's residual predicted at the located
+        estimate ``theta`` so far and ``S_c = 1 + J_c P J_c^T`` its predicted variance
+        (``P`` the located covariance). A step the located estimate predicts within ``k``
+        standard deviations counts in full; one far outside (a linearisation far from the
+        estimate across a stick/slip hinge, a bad start state) is down-weighted, so that
+        one step cannot overturn the evidence of many (``docs/learner.md`` section 4).
+        Early, ``P`` is wide and ``S`` large: nothing is gated."""
+        k = self.config.innovation_gate
+        A, b = self._system(state.located_information, state.located_gradient)
+        P = fit.spd_inverse(A)
+        theta = P @ b
+        D = J.shape[1]
+        e = r + sum(J[:, d] * (theta[d] - center[d]) for d in range(D))
+        S = 1.0 + sum(J[:, d] * P[d, f] * J[:, f] for d in range(D) for f in range(D))
+        z = jnp.abs(e) / jnp.sqrt(S)
+        weight = jnp.where(z > k, k / jnp.maximum(z, 1e-30), 1.0)
+        return jnp.sqrt(weight)
 
     def estimates(self, state: LearnerState) -> Estimates:
         """Coefficient estimates from the accumulated one-step prediction errors
@@ -1048,13 +1080,17 @@ class Learner(eqx.Module):
         J_white = J * whiten[:, None]
         r0_white = r0 * whiten
 
-        def accumulate(information, gradient, products, trail, J_used, discard):
+        def accumulate(information, gradient, products, trail, J_used, discard, root_weight=1.0):
             """The evidence with this step's (possibly masked) Jacobian: information and
             gradient forgotten through the excitation gate; the robust covariance's meat
             from this step's score J_c e_c (C, D) with the residual e at the updated
             estimate (the full Jacobian predicts it), its product with itself and with the
             kernel-weighted past scores, forgotten as the information is (squared: a weight
-            w on a squared residual weighs its score product by w^2)."""
+            w on a squared residual weighs its score product by w^2). ``root_weight`` (C,)
+            is the square root of a weight per component on this step's squared residual
+            (the innovation gate): it scales the step's Jacobian and residual alike."""
+            J_used = J_used * jnp.asarray(root_weight)[..., None]
+            r_used = r0_white * root_weight
             gate = forgetting_gate(
                 information, J_used, c.evidence_forgetting, c.evidence_unexcited_rate
             )
@@ -1062,12 +1098,12 @@ class Learner(eqx.Module):
             information = gate[:, None, None] * information + jnp.einsum(
                 "cd,ce->cde", J_used, J_used
             )
-            gradient = gate[:, None] * gradient + J_used * (J_used @ lin_center - r0_white)[:, None]
+            gradient = gate[:, None] * gradient + J_used * (J_used @ lin_center - r_used)[:, None]
             A_now, b_now = self._system(information, gradient)
             theta_now = fit.spd_inverse(A_now) @ b_now
             e = r0_white + sum(J_white[:, d] * (theta_now[d] - lin_center[d]) for d in range(D))
             products, trail = accumulate_scores(
-                products, trail, J_used * e[:, None], gate, c.score_correlation
+                products, trail, J_used * (e * root_weight)[:, None], gate, c.score_correlation
             )
             return information, gradient, products, trail, gate
 
@@ -1083,13 +1119,15 @@ class Learner(eqx.Module):
             # kept through a conflict: a step is located only where its linearisation point
             # is within the range factor of what the step itself prefers, so the far
             # linearisations that a conflict discards never entered it
+            J_located = jnp.where(located[None, :], J_white, 0.0)
             located_evidence = accumulate(
                 state.located_information,
                 state.located_gradient,
                 state.located_products,
                 state.located_trail,
-                jnp.where(located[None, :], J_white, 0.0),
+                J_located,
                 jnp.zeros((), bool),
+                self._innovation_weight(state, J_located, r0_white, lin_center),
             )
         else:  # every step located: the same evidence
             located_evidence = (information, gradient, score_products, score_trail, gate)

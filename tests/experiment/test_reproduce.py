@@ -122,6 +122,7 @@ def test_refuses_to_overwrite_and_force_gives_the_same_numbers(run_dir, tmp_path
         ("[learner]\nline_ratio = 1.5\n", "learner.line_ratio"),
         ("[learner]\nstall_speed = 1.5\n", "learner.stall_speed"),
         ("[learner]\ninterval_floor = 0.05\n", "learner.interval_floor"),
+        ("[learner]\ninnovation_gate = 0.0\n", "learner.innovation_gate"),
         ("[learner]\nrange_factor = 1.0\n", "learner.range_factor"),
         ("[learner]\nrange_test = 1\n", "learner.range_test"),
         ("[scenario]\nslope_deg = 75.0\n", "scenario.slope_deg"),

@@ -471,3 +471,38 @@ def test_a_reported_interval_is_never_narrower_than_the_floor(icy_run):
     assert float(bare.high[1] - bare.low[1]) < float(high[1] - low[1])
     with pytest.raises(ValueError, match="interval_floor"):
         Learner.for_scenario(scenario, LearnerConfig(interval_floor=0.05))
+
+
+def test_the_innovation_gate_bounds_what_one_step_can_move(icy_run):
+    # Huber's weight on the normalised innovation z = e / sqrt(S) of a located step, with
+    # e its residual predicted at the located estimate and S = 1 + J P J^T
+    scenario, learner, result = icy_run
+    state = result.controller_state
+    k = learner.config.innovation_gate
+    A, b = learner._system(state.located_information, state.located_gradient)
+    P = np.linalg.inv(np.asarray(A, np.float64))
+    theta = P @ np.asarray(b, np.float64)
+    center = theta * np.array([1.05, 0.9])  # a linearisation point off the estimate
+    J = np.array([[0.0, 40.0], [3.0, -25.0], [0.0, 0.0]])
+    S = 1.0 + np.einsum("cd,de,ce->c", J, P, J)
+    agree = -J @ (theta - center)  # the residual the located estimate predicts
+    for z in (0.0, 0.5 * k, 2.0 * k, 10.0 * k, 1e3 * k):
+        r = agree + z * np.sqrt(S) * np.array([1.0, -1.0, 1.0])
+        root = np.asarray(
+            learner._innovation_weight(
+                state, jnp.asarray(J, jnp.float32), jnp.asarray(r, jnp.float32), center
+            )
+        )
+        want = 1.0 if z <= k else k / z
+        assert root**2 == pytest.approx(np.full(3, want), rel=2e-3), z
+        # bounded influence: the weighted innovation w |e| never exceeds k sqrt(S)
+        assert np.all(root**2 * z * np.sqrt(S) <= k * np.sqrt(S) * (1 + 2e-3))
+    off = eqx.tree_at(
+        lambda l: l.config, learner, dataclasses.replace(learner.config, innovation_gate=np.inf)
+    )
+    r = agree + 1e3 * np.sqrt(S)
+    np.testing.assert_array_equal(
+        off._innovation_weight(state, jnp.asarray(J, jnp.float32), jnp.asarray(r), center), 1.0
+    )
+    with pytest.raises(ValueError, match="innovation_gate"):
+        Learner.for_scenario(scenario, LearnerConfig(innovation_gate=0.0))
