@@ -299,6 +299,10 @@ class LearnerState(eqx.Module):
     located_products: Float[Array, "C D C D"]
     located_trail: Float[Array, "C D"]
     located_count: Float[Array, " D"]  # located steps per coefficient (forgotten likewise)
+    # the same count under the robust covariance's kernel (effective degrees of freedom):
+    # sum_{j,l} phi^|j-l| x_j x_l and its trail sum_j phi^(k-j) x_j, x_j = located at step j
+    located_kernel: Float[Array, " D"]
+    located_count_trail: Float[Array, " D"]
     prediction_error: Float[Array, ""]  # smoothed one-step position error [m]
     tracking_error: Float[Array, ""]  # smoothed predicted tracking error [m]
     learned_active: Bool[Array, ""]
@@ -425,6 +429,30 @@ def t_quantile(dof):
     table = jnp.asarray(t.ppf(0.975, np.arange(1, _T_TABLE + 1)), jnp.float32)
     index = jnp.clip(jnp.floor(dof).astype(jnp.int32) - 1, 0, _T_TABLE - 1)
     return jnp.where(dof < 1.0, jnp.inf, jnp.where(dof >= _T_TABLE + 1, 1.96, table[index]))
+
+
+def accumulate_count(count, kernel, trail, added, kept, correlation):
+    """One step of the located count and of the same count under the kernel: ``count`` =
+    ``sum_j w_j x_j``, ``kernel`` = ``sum_{j,l} phi^|j - l| w_j w_l x_j x_l`` and ``trail`` =
+    ``sum_j phi^(k - j) w_j x_j``, with ``x_j`` this step's ``added`` (0 or 1 per
+    coefficient), the old weights ``w_j`` multiplied by ``kept`` and ``phi`` =
+    ``correlation``. Returns ``(count, kernel, trail)``."""
+    count = kept * count + added
+    kernel = kept**2 * kernel + added + 2.0 * correlation * kept * added * trail
+    trail = added + correlation * kept * trail
+    return count, kernel, trail
+
+
+def effective_count(state) -> Float[Array, " D"]:
+    """Located steps per coefficient, counted as independent ones under the robust
+    covariance's kernel: ``n_eff = n^2 / sum_{j,l} phi^|j - l| x_j x_l`` (``x_j`` = 1 where
+    step ``j`` located the coefficient, forgotten as the evidence is). The sandwich already
+    treats the scores of successive steps as correlated by ``phi``; the interval's ``t``
+    quantile does the same with its degrees of freedom. Steps far apart count one each; a
+    burst of consecutive located steps (one slide) counts about ``(1 - phi) / (1 + phi)`` of
+    a step each (docs/learner.md section 4)."""
+    n = state.located_count
+    return jnp.where(state.located_kernel > 0.0, n**2 / jnp.maximum(state.located_kernel, 1e-30), n)
 
 
 def _probe_step(theta):
@@ -625,6 +653,8 @@ class Learner(eqx.Module):
             located_products=jnp.zeros((3, D, 3, D)),
             located_trail=jnp.zeros((3, D)),
             located_count=jnp.zeros((D,)),
+            located_kernel=jnp.zeros((D,)),
+            located_count_trail=jnp.zeros((D,)),
             prediction_error=jnp.asarray(jnp.inf),
             tracking_error=jnp.asarray(jnp.inf),
             learned_active=jnp.zeros((), bool),
@@ -713,7 +743,7 @@ class Learner(eqx.Module):
         theta = cov @ b
         robust_var = robust_variance(cov, state.located_products)
         std = jnp.sqrt(jnp.maximum(jnp.maximum(jnp.diagonal(cov), robust_var), 0.0))
-        half = t_quantile(state.located_count - 1.0) * std
+        half = t_quantile(effective_count(state) - 1.0) * std
         scale = jnp.maximum(jnp.abs(theta), 1e-3)
         inside = (theta >= self.model.lower) & (theta <= self.model.upper)
         identifiable = (half <= self.config.identifiable_rel_width * scale) & (
@@ -1132,9 +1162,14 @@ class Learner(eqx.Module):
         else:  # every step located: the same evidence
             located_evidence = (information, gradient, score_products, score_trail, gate)
         # a step counts towards the interval's degrees of freedom only if it added evidence
-        located_count = jnp.max(located_evidence[-1]) * state.located_count + (
-            located & finite & counted
-        ).astype(float)
+        located_count, located_kernel, located_count_trail = accumulate_count(
+            state.located_count,
+            state.located_kernel,
+            state.located_count_trail,
+            (located & finite & counted).astype(float),
+            jnp.max(located_evidence[-1]),
+            c.score_correlation,
+        )
         located_evidence = located_evidence[:-1]
         updated = eqx.tree_at(
             lambda s: (
@@ -1147,11 +1182,13 @@ class Learner(eqx.Module):
                 s.located_products,
                 s.located_trail,
                 s.located_count,
+                s.located_kernel,
+                s.located_count_trail,
             ),
             updated,
             (information, gradient, score_products, score_trail)
             + tuple(located_evidence)
-            + (located_count,),
+            + (located_count, located_kernel, located_count_trail),
         )
 
         # model-based velocity at this step (the learned model's one-step prediction)
@@ -1356,6 +1393,8 @@ class Learner(eqx.Module):
             located_products=updated.located_products,
             located_trail=updated.located_trail,
             located_count=located_count,
+            located_kernel=located_kernel,
+            located_count_trail=located_count_trail,
             prediction_error=prediction_error,
             tracking_error=tracking_error,
             learned_active=active,

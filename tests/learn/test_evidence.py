@@ -350,3 +350,41 @@ def test_a_learned_policy_that_parks_the_rover_hands_over_to_the_baseline(glaze_
         k += 1
     held, _, info = step(held, measurements[k], np.float32(0.2 * k))
     assert not bool(info.stalled)
+
+
+def test_the_effective_located_count_is_the_kernel_weighted_double_sum():
+    # the recursion against the explicit sums over a random located pattern with forgetting
+    from types import SimpleNamespace
+
+    from terralearn.learn.learner import accumulate_count, effective_count
+
+    rng = np.random.default_rng(3)
+    phi, steps = 0.7, 300
+    x = (rng.random((steps, 2)) < [0.1, 0.6]).astype(np.float32)
+    kept = rng.uniform(0.97, 1.0, steps).astype(np.float32)
+    count = kernel = trail = jnp.zeros(2)
+    for k in range(steps):
+        count, kernel, trail = accumulate_count(count, kernel, trail, x[k], kept[k], phi)
+    # weight of step j at the end: the product of the later steps' kept factors
+    w = np.array([np.prod(kept[j + 1 :], dtype=np.float64) for j in range(steps)])
+    lag = np.abs(np.arange(steps)[:, None] - np.arange(steps)[None, :])
+    for d in range(2):
+        wx = w * x[:, d]
+        assert float(count[d]) == pytest.approx(wx.sum(), rel=1e-4)
+        assert float(kernel[d]) == pytest.approx(wx @ (phi**lag) @ wx, rel=1e-4)
+    # a burst of n consecutive located steps counts n (1 - phi) / (1 + phi) and the edges;
+    # steps far apart count one each
+    n = 15
+    burst = SimpleNamespace(located_count=jnp.zeros(1), located_kernel=jnp.zeros(1))
+    c = k_ = t = jnp.zeros(1)
+    for _ in range(n):
+        c, k_, t = accumulate_count(c, k_, t, jnp.ones(1), 1.0, phi)
+    burst.located_count, burst.located_kernel = c, k_
+    exact = n**2 / (n + 2 * sum((n - h) * phi**h for h in range(1, n)))
+    assert float(effective_count(burst)[0]) == pytest.approx(exact, rel=1e-5)
+    assert float(effective_count(burst)[0]) < 0.3 * n
+    c = k_ = t = jnp.zeros(1)
+    for step in range(40 * n):
+        c, k_, t = accumulate_count(c, k_, t, jnp.full(1, float(step % 40 == 0)), 1.0, phi)
+    apart = SimpleNamespace(located_count=c, located_kernel=k_)
+    assert float(effective_count(apart)[0]) == pytest.approx(n, rel=1e-5)
