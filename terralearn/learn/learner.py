@@ -123,7 +123,9 @@ class LearnerConfig(eqx.Module):
         exponential forgetting, as before the gate; 0: what is known is kept forever).
     score_correlation : correlation per step of the exponential kernel in the robust
         (sandwich) covariance of the evidence estimate (0.7); the reported standard error is
-        the larger of the model-based and the robust one (docs/learner.md section 4).
+        the larger of the model-based and the robust one, and the interval's degrees of
+        freedom count the located steps under the same kernel (:func:`effective_count`;
+        docs/learner.md section 4).
     conflict_ratio : the accumulated evidence is discarded when the recent window alone
         prefers another member by far: its whitened window error below this fraction of the
         fittest member's (0.25; 0 disables; window fitness only). A Gauss-Newton quadratic
