@@ -19,8 +19,9 @@ information (the bounds ``[0, 20]^2``; ``least_squares`` and CMA start at their 
 * pycma's CMA-ES (``cma``), population 8, 400 evaluations at most;
 * evosax's CMA-ES, population 8, 50 generations;
 * and, beside them, terralearn's learner itself, online: the drive's measurements replayed
-  through the rover's API (:meth:`OnlineLearner.compiled_step`, one call per control
-  period, the baseline driving as logged), its reported estimate after the last step of each
+  through ``OnlineLearner``'s step (one call per control period, the baseline driving as
+  logged; the learner passed as an argument, so that one compilation serves both noise
+  levels), its reported estimate after the last step of each
   data length. It does not minimise this objective: it sees each step once, in order, and
   its estimate is its located evidence (``docs/learner.md`` section 4) with the GA's best
   as linearisation point, so the row compares what a rover would report by then.
@@ -410,14 +411,13 @@ def run(noise_factors=(1.0, 10.0), durations=DURATIONS, drives: int = DRIVES, se
             )
             if factor == noise_factors[0]:
                 _compile(objective, data, keys)  # the same shapes at every noise level
-            methods = [*METHODS, (LEARNER_ROW, None)]
-            for name, method in methods:
+            estimates = []
+            for name, method in METHODS:
                 start = time.perf_counter()
-                if method is None:  # measured in its own pass above
-                    thetas, wall = learner[seconds]
-                else:
-                    thetas = np.asarray(method(objective, data, keys), float)
-                    wall = time.perf_counter() - start
+                thetas = np.asarray(method(objective, data, keys), float)
+                estimates.append((name, thetas, time.perf_counter() - start))
+            estimates.append((LEARNER_ROW, *learner[seconds]))  # its own pass, above
+            for name, thetas, wall in estimates:
                 error = np.abs(thetas - TRUTH) / TRUTH  # (drives, 2)
                 rms = np.sqrt(np.mean(error**2, axis=0))
                 q = _q(objective, thetas, data)
