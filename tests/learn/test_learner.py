@@ -405,7 +405,6 @@ def test_a_batch_of_rovers_gives_each_single_run_its_numbers():
     # and slip and the GA's ranking amplify that over tens of steps (from step 23 on here),
     # so the comparison covers 20 steps, in which a mix-up of the rovers would show at once
     # (their estimates differ by 85% from step 5 on).
-    # (The runs are as long as the module's, so a single run reuses its compiled loop.)
     scenario = Scenario.paper()
     learner = Learner.for_scenario(scenario)
     compared = 20
