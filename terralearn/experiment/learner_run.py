@@ -16,28 +16,42 @@ from .metrics import compute_metrics
 from .run import summary, timed_simulate
 
 
+def online_step_timer(controller, scenario: Scenario):
+    """``timer(key, measurements) -> (times, actions)``: :func:`online_step_times` for one
+    controller, with its step compiled once for all the runs it times (a new
+    ``compiled_step()`` per run would trace, lower and load the whole step again: seconds
+    per seed in ``terralearn reproduce``)."""
+    online = OnlineLearner(learner=controller, scenario=scenario)
+    step = online.compiled_step()  # what a rover calls: the controller compiled as constants
+    init = jax.jit(lambda key, measurement: online.init(key, measurement))
+    dt = float(scenario.dt)
+
+    def timer(key, measurements):
+        state = init(key, measurements[0])
+        # compile (init's state has the types a step returns, so one signature; the second
+        # warm-up call checks that nothing is left to compile before anything is timed)
+        # (the time goes in as a NumPy float32, as a rover's clock reading would: cheaper
+        # to pass than a new jax array each period)
+        warm, _, _ = step(state, measurements[0], np.float32(0.0))
+        jax.block_until_ready(step(warm, measurements[0], np.float32(0.2)))
+        times, actions = [], []
+        for k, z in enumerate(measurements):
+            start = time.perf_counter()
+            state, action, _ = step(state, z, np.float32(k * dt))
+            action = jax.block_until_ready(action)
+            times.append(time.perf_counter() - start)
+            actions.append(np.asarray(action))
+        return np.asarray(times), np.asarray(actions)
+
+    return timer
+
+
 def online_step_times(controller, scenario: Scenario, key, measurements) -> np.ndarray:
     """Wall time [s] of each online ``step`` (after compilation) over ``measurements``,
     and the actions, for comparison with the batch run. ``controller`` is any closed-loop
     controller (the learner, the baseline, the network); the step includes the
     estimator and the observation, as on a rover."""
-    online = OnlineLearner(learner=controller, scenario=scenario)
-    step = online.compiled_step()  # what a rover calls: the controller compiled as constants
-    state = online.init(key, measurements[0])
-    # compile (init's state has the types a step returns, so one signature; the second
-    # warm-up call checks that nothing is left to compile before anything is timed)
-    # (the time goes in as a NumPy float32, as a rover's clock reading would: cheaper to
-    # pass than a new jax array each period)
-    warm, _, _ = step(state, measurements[0], np.float32(0.0))
-    jax.block_until_ready(step(warm, measurements[0], np.float32(0.2)))
-    times, actions = [], []
-    for k, z in enumerate(measurements):
-        start = time.perf_counter()
-        state, action, _ = step(state, z, np.float32(k * float(scenario.dt)))
-        action = jax.block_until_ready(action)
-        times.append(time.perf_counter() - start)
-        actions.append(np.asarray(action))
-    return np.asarray(times), np.asarray(actions)
+    return online_step_timer(controller, scenario)(key, measurements)
 
 
 def run_learner(
@@ -102,12 +116,15 @@ def learner_summary(
     return out
 
 
-def learner_online_summary(learner: Learner, scenario: Scenario, result, seed: int) -> dict:
-    """Online step times and online/batch agreement of a learner run."""
+def learner_online_summary(
+    learner: Learner, scenario: Scenario, result, seed: int, timer=None
+) -> dict:
+    """Online step times and online/batch agreement of a learner run (``timer``: an
+    :func:`online_step_timer` of this learner and scenario, reused over runs)."""
     trace = result.trace
     n = int(np.sum(np.asarray(trace.active)))
-    key = jax.random.key(seed)
-    step_times, actions = online_step_times(learner, scenario, key, trace.measurement[: n + 1])
+    timer = timer or online_step_timer(learner, scenario)
+    step_times, actions = timer(jax.random.key(seed), trace.measurement[: n + 1])
     # agreement to float rounding; a GA tie-break can amplify it later (docs/learner.md)
     diff = np.abs(actions - np.asarray(trace.action[: n + 1])).max(axis=1)
     return {

@@ -36,7 +36,7 @@ from .._io import atomic_write
 from ..learn import Learner
 from .batch import sweep
 from .config import ExperimentConfig
-from .learner_run import learner_online_summary, learner_summary, online_step_times
+from .learner_run import learner_online_summary, learner_summary, online_step_timer
 from .network_run import network_summary, train_network
 from .run import baseline_controller, summary
 
@@ -195,13 +195,12 @@ def run_experiment(config: ExperimentConfig, work: Path, progress=None) -> list[
 
     def finish(name, controller, results, wall, summarise, learner=None):
         tables = []
+        timer = online_step_timer(controller, scenario)  # one compiled step for every seed
         for seed, result in zip(seeds, results, strict=True):
             n = int(np.sum(np.asarray(result.trace.active)))
-            out = summarise(seed, result, wall)
+            out = summarise(seed, result, wall, timer)
             if "step_times_s" not in out:
-                times, _ = online_step_times(
-                    controller, scenario, jax.random.key(seed), result.trace.measurement[: n + 1]
-                )
+                times, _ = timer(jax.random.key(seed), result.trace.measurement[: n + 1])
                 out["step_times_s"] = times
             times = np.asarray(out.pop("step_times_s"))
             out["step_ms_mean"] = float(np.mean(times) * 1e3)
@@ -222,15 +221,15 @@ def run_experiment(config: ExperimentConfig, work: Path, progress=None) -> list[
         controller,
         results,
         wall,
-        lambda seed, result, wall: summary("baseline", seed, laps, result.metrics, wall),
+        lambda seed, result, wall, timer: summary("baseline", seed, laps, result.metrics, wall),
     )
     # GA learner
     learner = Learner.for_scenario(scenario, config.learner)
     results, wall = _batch(scenario, learner, seeds, laps)
 
-    def summarise_learner(seed, result, wall):
+    def summarise_learner(seed, result, wall, timer):
         out = learner_summary(learner, scenario, result, seed, laps, wall)
-        out.update(learner_online_summary(learner, scenario, result, seed))
+        out.update(learner_online_summary(learner, scenario, result, seed, timer))
         return out
 
     finish("ga", learner, results, wall, summarise_learner, learner)
@@ -240,7 +239,7 @@ def run_experiment(config: ExperimentConfig, work: Path, progress=None) -> list[
     controller = comparator.controller()
     results, wall = _batch(scenario, controller, seeds, laps)
 
-    def summarise_network(seed, result, wall):
+    def summarise_network(seed, result, wall, timer):
         return network_summary(comparator, training, seed, laps, result, wall)
 
     finish("nn", controller, results, wall, summarise_network)

@@ -17,6 +17,12 @@ from terralearn.learn import Learner, LearnerConfig, OnlineLearner
 
 STEPS = 450  # 90 s: the learned policy may act from 60 s on (min_learning_time)
 
+# The online tests of the icy drive compile two programs between them (the rover's
+# ``compiled_step`` and ``filter_jit(step)``, each with a NumPy float32 time): on one worker
+# each is compiled once and then loaded from the compilation cache (tens of seconds each);
+# split over two workers, both could compile the same program side by side.
+ONLINE = pytest.mark.xdist_group("icy_online")
+
 
 @pytest.fixture(scope="module")
 def icy_run():
@@ -101,6 +107,7 @@ def test_same_seed_same_numbers(icy_run):
     np.testing.assert_array_equal(np.asarray(again.trace.action), np.asarray(result.trace.action))
 
 
+@ONLINE
 def test_online_mode_gives_the_batch_numbers(icy_run):
     # The same learner stepped from Python once per control period on the same
     # measurements: identical up to float rounding (two XLA compilations) for 50 steps.
@@ -110,6 +117,7 @@ def test_online_mode_gives_the_batch_numbers(icy_run):
     np.testing.assert_allclose(actions, np.asarray(result.trace.action[:50]), atol=1e-4)
 
 
+@ONLINE
 def test_compiled_step_gives_the_filter_jit_actions(icy_run):
     scenario, learner, result = icy_run
     online = OnlineLearner(learner=learner, scenario=scenario)
@@ -119,11 +127,12 @@ def test_compiled_step_gives_the_filter_jit_actions(icy_run):
     for k in range(30):
         actions = []
         for i, step in enumerate(steps):
-            states[i], action, _ = step(states[i], z[k], jnp.asarray(k * 0.2))
+            states[i], action, _ = step(states[i], z[k], np.float32(k * 0.2))
             actions.append(np.asarray(action))
         np.testing.assert_allclose(actions[0], actions[1], atol=1e-4)
 
 
+@ONLINE
 def test_online_state_keeps_its_types_so_the_step_compiles_once(icy_run):
     # init's state and the state a step returns have the same dtypes and weak types: a
     # mismatch would make the rover's second call compile the whole step again (seconds)
@@ -139,6 +148,7 @@ def test_online_state_keeps_its_types_so_the_step_compiles_once(icy_run):
     assert kinds(state) == kinds(after)
 
 
+@ONLINE
 def test_nan_measurement_does_not_corrupt_populations(icy_run):
     scenario, learner, result = icy_run
     online = OnlineLearner(learner=learner, scenario=scenario)
@@ -148,7 +158,7 @@ def test_nan_measurement_does_not_corrupt_populations(icy_run):
     z[31, 2] = np.inf
     state = online.init(jax.random.key(7), jnp.asarray(z[0]))
     for k in range(60):
-        state, action, info = step(state, jnp.asarray(z[k]), jnp.asarray(k * 0.2))
+        state, action, info = step(state, jnp.asarray(z[k]), np.float32(k * 0.2))
         assert np.all(np.isfinite(np.asarray(action)))
     learner_state = state[1]
     for pop in (learner_state.dynamics, learner_state.control):
