@@ -27,8 +27,12 @@ ONLINE = pytest.mark.xdist_group("icy_online")
 @pytest.fixture(scope="module")
 def icy_run():
     # A low-friction terrain the learner has never seen (not the paper's values): the
-    # wheels slip often, so mu_w is identifiable from a short drive.
-    scenario = Scenario.paper().replace(slope=math.radians(20.0), mu_s=3.0, mu_w=0.6)
+    # wheels slip often, so mu_w is identifiable from a short drive. Its values are arrays
+    # (traced, as a sweep passes them), so that runs on other values of them reuse this
+    # run's compilation (the batch test's single runs).
+    scenario = Scenario.paper().replace(
+        slope=jnp.asarray(math.radians(20.0)), mu_s=jnp.asarray(3.0), mu_w=jnp.asarray(0.6)
+    )
     learner = Learner.for_scenario(scenario)
     result = simulate(scenario, learner, jax.random.key(7), jnp.asarray(100.0), STEPS)
     return scenario, learner, result
@@ -408,15 +412,15 @@ def test_neighbour_challengers_are_the_joint_pattern_around_the_best():
     assert top.max() <= 20.0
 
 
-def test_a_batch_of_rovers_gives_each_single_run_its_numbers():
+def test_a_batch_of_rovers_gives_each_single_run_its_numbers(icy_run):
     # vmap over seeds and terrains (the throughput benchmark's batch, where the model
-    # calls merge the rovers into their row axis) against one rover at a time. The batched
-    # and the single compilations round some operations differently in the last bit; stick
-    # and slip and the GA's ranking amplify that over tens of steps (from step 23 on here),
-    # so the comparison covers 20 steps, in which a mix-up of the rovers would show at once
-    # (their estimates differ by 85% from step 5 on).
-    scenario = Scenario.paper()
-    learner = Learner.for_scenario(scenario)
+    # calls merge the rovers into their row axis) against one rover at a time (the icy
+    # drive's program: its terrain values are traced). The batched and the single
+    # compilations round some operations differently in the last bit; stick and slip and
+    # the GA's ranking amplify that over tens of steps, so the comparison covers 20 steps,
+    # in which a mix-up of the rovers would show at once (their estimates differ by more
+    # than 30% within them).
+    scenario, learner, _ = icy_run
     compared = 20
 
     def run(key, mu_w):
