@@ -38,6 +38,18 @@ def test_bad_input_is_one_line_exit_2(args, name):
     assert "Traceback" not in proc.stderr and proc.stdout == ""
 
 
+def test_bad_input_is_refused_before_jax_is_imported():
+    # the package's names load on first use, so the command line checks its arguments
+    # without paying JAX's import (seconds), and every public name still resolves
+    code = (
+        "import sys, terralearn, terralearn.cli; assert 'jax' not in sys.modules; "
+        "[getattr(terralearn, name) for name in terralearn.__all__]; "
+        "assert 'jax' in sys.modules and set(terralearn.__all__) <= set(dir(terralearn))"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+
+
 def test_run_json_keys():
     proc = _run("run", "--controller", "baseline", "--laps", "1", "--seed", "2", "--json")
     assert proc.returncode == 0, proc.stderr

@@ -27,11 +27,11 @@ ONLINE = pytest.mark.xdist_group("icy_online")
 @pytest.fixture(scope="module")
 def icy_run():
     # A low-friction terrain the learner has never seen (not the paper's values): the
-    # wheels slip often, so mu_w is identifiable from a short drive. Its values are arrays
-    # (traced, as a sweep passes them), so that runs on other values of them reuse this
-    # run's compilation (the batch test's single runs).
+    # wheels slip often, so mu_w is identifiable from a short drive. Its values are strongly
+    # typed float32 arrays (traced, as a sweep passes them), so that runs on other values of
+    # them reuse this run's compilation (the batch test's single runs).
     scenario = Scenario.paper().replace(
-        slope=jnp.asarray(math.radians(20.0)), mu_s=jnp.asarray(3.0), mu_w=jnp.asarray(0.6)
+        slope=jnp.float32(math.radians(20.0)), mu_s=jnp.float32(3.0), mu_w=jnp.float32(0.6)
     )
     learner = Learner.for_scenario(scenario)
     result = simulate(scenario, learner, jax.random.key(7), jnp.asarray(100.0), STEPS)
