@@ -144,10 +144,8 @@ def _enable_compilation_cache() -> None:
     jax.config.update("jax_compilation_cache_dir", path)
 
 
-def _run(args) -> dict:
-    _enable_compilation_cache()
-    from .experiment import run_baseline
-    from .experiment.run import summary
+def _scenario(args):
+    """The paper scenario with the terrain of ``--slope``, ``--mu-s`` and ``--mu-w``."""
     from .scenario import Scenario
 
     changes = {}
@@ -157,7 +155,31 @@ def _run(args) -> dict:
         changes["mu_s"] = args.mu_s
     if args.mu_w is not None:
         changes["mu_w"] = args.mu_w
-    scenario = Scenario.paper().replace(**changes)
+    return Scenario.paper().replace(**changes)
+
+
+def _traced_terrain(scenario):
+    """``scenario`` with its base terrain's values as float32 arrays. As Python floats they
+    are constants of the compiled closed loop, so every new terrain compiled it again; as
+    arrays they are traced, and a run on another terrain is the same program, loaded from
+    the persistent compilation cache (a learner's loop: about half a minute saved)."""
+    import jax.numpy as jnp
+
+    terrain = scenario.terrain
+    return scenario.replace(
+        slope=jnp.float32(terrain.slope),
+        mu_s=jnp.float32(terrain.mu_s),
+        mu_w=jnp.float32(terrain.mu_w),
+    )
+
+
+def _run(args) -> dict:
+    _enable_compilation_cache()
+    from .experiment import run_baseline
+    from .experiment.run import summary
+
+    scenario = _scenario(args)
+    terrain_keys = _terrain_keys(scenario)  # the values as given, not their float32 roundings
     if args.controller == "ga":
         from .experiment.learner_run import run_learner
 
@@ -166,23 +188,20 @@ def _run(args) -> dict:
             from .learn import FrictionModel
 
             model = FrictionModel.pinned(float(scenario.terrain.mu_s), float(scenario.terrain.mu_w))
-        out = run_learner(scenario, args.seed, args.laps, model=model)
+        out = run_learner(_traced_terrain(scenario), args.seed, args.laps, model=model)
         out["known_friction"] = bool(args.known_friction)
         for key in ("learner", "result", "step_times_s"):
             out.pop(key)
-        out.update(_terrain_keys(scenario))
+        out.update(terrain_keys)
         return out
     if args.controller == "nn":
         out = _run_network(args, scenario)
         out.pop("result")
         out.pop("step_times_s", None)
-        out.update(_terrain_keys(scenario))
+        out.update(terrain_keys)
         return out
-    result, wall = run_baseline(scenario, args.seed, args.laps)
-    return {
-        **summary("baseline", args.seed, args.laps, result.metrics, wall),
-        **_terrain_keys(scenario),
-    }
+    result, wall = run_baseline(_traced_terrain(scenario), args.seed, args.laps)
+    return {**summary("baseline", args.seed, args.laps, result.metrics, wall), **terrain_keys}
 
 
 def _run_network(args, scenario) -> dict:

@@ -2,6 +2,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 
@@ -48,6 +49,30 @@ def test_bad_input_is_refused_before_jax_is_imported():
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_runs_on_two_terrains_are_one_program():
+    # `terralearn run` passes the terrain's values traced: a run on a new terrain is the
+    # program compiled for another, loaded from the persistent cache instead of compiled again
+    import argparse
+
+    import jax
+    import jax.numpy as jnp
+
+    from terralearn import cli
+    from terralearn.experiment.run import baseline_controller, simulate
+
+    def hlo(scenario):
+        key, laps = jax.random.key(0), jnp.asarray(1.0)
+        return simulate.lower(scenario, baseline_controller(), key, laps, 20).as_text()
+
+    paper, icy = (
+        cli._scenario(argparse.Namespace(slope=slope, mu_s=mu_s, mu_w=mu_w))
+        for slope, mu_s, mu_w in ((None, None, None), (20.0, 3.0, 0.6))
+    )
+    assert hlo(cli._traced_terrain(paper)) == hlo(cli._traced_terrain(icy))
+    assert hlo(paper) != hlo(icy)  # as Python floats, constants of two programs
+    assert float(cli._traced_terrain(icy).terrain.mu_w) == np.float32(0.6)
 
 
 def test_run_json_keys():
