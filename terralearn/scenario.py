@@ -1,8 +1,12 @@
 """The scenario: everything that defines one experiment's world (paper Section IV).
 
 A :class:`Scenario` is a pytree: its physical constants (slope, friction, mass, noise,
-desired speed, ...) are traced leaves, so a sweep over terrains or vehicles is a
-``jax.vmap``; sizes that change array shapes (track resolution, substeps) are static.
+desired speed, ...) are leaves, so a sweep over terrains or vehicles is a ``jax.vmap``;
+sizes that change array shapes (track resolution, substeps) are static. Under
+``equinox.filter_jit`` a leaf given as a Python float is static too (a constant of the
+compiled program, so each new value compiles again); given as an array it is traced, and
+one compilation serves every value (``terralearn run`` passes the terrain's values so, and
+:func:`~terralearn.experiment.batch.sweep` every value that differs between its terrains).
 """
 
 from __future__ import annotations
