@@ -85,10 +85,6 @@ def test_run_json_keys():
     assert out["J_tot"] == pytest.approx(out["J_r"] + out["J_v"], rel=1e-6)
 
 
-# on the worker of tests/experiment/test_reproduce.py, after its tiny reproduction: the
-# paper learner's online step is the same program there, so it loads from the compilation
-# cache instead of compiling again (about half a minute)
-@pytest.mark.xdist_group("reproduce")
 def test_run_ga_json_keys():
     proc = _run("run", "--controller", "ga", "--laps", "1", "--json")
     assert proc.returncode == 0, proc.stderr
