@@ -158,21 +158,6 @@ def _scenario(args):
     return Scenario.paper().replace(**changes)
 
 
-def _traced_terrain(scenario):
-    """``scenario`` with its base terrain's values as float32 arrays. As Python floats they
-    are constants of the compiled closed loop, so every new terrain compiled it again; as
-    arrays they are traced, and a run on another terrain is the same program, loaded from
-    the persistent compilation cache (a learner's loop: about half a minute saved)."""
-    import jax.numpy as jnp
-
-    terrain = scenario.terrain
-    return scenario.replace(
-        slope=jnp.float32(terrain.slope),
-        mu_s=jnp.float32(terrain.mu_s),
-        mu_w=jnp.float32(terrain.mu_w),
-    )
-
-
 def _run(args) -> dict:
     _enable_compilation_cache()
     from .experiment import run_baseline
@@ -188,7 +173,7 @@ def _run(args) -> dict:
             from .learn import FrictionModel
 
             model = FrictionModel.pinned(float(scenario.terrain.mu_s), float(scenario.terrain.mu_w))
-        out = run_learner(_traced_terrain(scenario), args.seed, args.laps, model=model)
+        out = run_learner(scenario, args.seed, args.laps, model=model)
         out["known_friction"] = bool(args.known_friction)
         for key in ("learner", "result", "step_times_s"):
             out.pop(key)
@@ -200,7 +185,7 @@ def _run(args) -> dict:
         out.pop("step_times_s", None)
         out.update(terrain_keys)
         return out
-    result, wall = run_baseline(_traced_terrain(scenario), args.seed, args.laps)
+    result, wall = run_baseline(scenario, args.seed, args.laps)
     return {**summary("baseline", args.seed, args.laps, result.metrics, wall), **terrain_keys}
 
 

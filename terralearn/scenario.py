@@ -67,6 +67,19 @@ class Scenario(eqx.Module):
     def physics(self) -> Physics:
         return Physics(vehicle=self.vehicle, terrain=self.terrain, gravity=self.gravity)
 
+    def traced_terrain(self) -> Scenario:
+        """A copy with the base terrain's values (``slope``, ``mu_s``, ``mu_w``) as float32
+        arrays. Under :func:`equinox.filter_jit` a Python float is a constant of the compiled
+        program, so every new terrain compiles the closed loop again (a learner's: about
+        half a minute on two cores); as arrays they are traced, and a run on another terrain
+        is the same program (loaded from the persistent compilation cache)."""
+        terrain = self.terrain
+        return self.replace(
+            slope=jnp.float32(terrain.slope),
+            mu_s=jnp.float32(terrain.mu_s),
+            mu_w=jnp.float32(terrain.mu_w),
+        )
+
     def replace(self, **changes) -> Scenario:
         """A copy with top-level fields or the shortcuts ``slope`` [rad], ``mu_s``,
         ``mu_w`` (base terrain) replaced."""

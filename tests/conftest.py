@@ -1,7 +1,10 @@
+import contextlib
+import fcntl
 import os
 import sys
 
 import jax
+import pytest
 
 # Persistent compilation cache: repeated test runs skip most XLA compilation.
 jax.config.update(
@@ -14,3 +17,24 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 # Make the independent references in tests/reference importable.
 sys.path.insert(0, os.path.dirname(__file__))
+
+
+@contextlib.contextmanager
+def _held(path):
+    with open(path, "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+@pytest.fixture(scope="session")
+def shared_program(tmp_path_factory):
+    """``with shared_program(name):`` around the first call of a program that tests on
+    either xdist worker share (the same compiled closed loop on traced values): whoever
+    gets there first compiles it and writes the persistent cache, the other waits and loads
+    it, instead of both compiling it side by side (half a minute of two cores each, for a
+    learner's loop)."""
+    root = tmp_path_factory.getbasetemp().parent  # one folder for every worker
+    return lambda name: _held(root / f"program-{name}.lock")

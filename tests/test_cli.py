@@ -52,8 +52,9 @@ def test_bad_input_is_refused_before_jax_is_imported():
 
 
 def test_runs_on_two_terrains_are_one_program():
-    # `terralearn run` passes the terrain's values traced: a run on a new terrain is the
-    # program compiled for another, loaded from the persistent cache instead of compiled again
+    # `terralearn run` passes the terrain's values (and the learner's float settings)
+    # traced: a run on a new terrain is the program compiled for another, loaded from the
+    # persistent cache instead of compiled again
     import argparse
 
     import jax
@@ -61,18 +62,26 @@ def test_runs_on_two_terrains_are_one_program():
 
     from terralearn import cli
     from terralearn.experiment.run import baseline_controller, simulate
+    from terralearn.learn import Learner, LearnerConfig
 
-    def hlo(scenario):
+    def hlo(scenario, controller=None):
         key, laps = jax.random.key(0), jnp.asarray(1.0)
-        return simulate.lower(scenario, baseline_controller(), key, laps, 20).as_text()
+        controller = controller or baseline_controller()
+        return simulate.lower(scenario, controller, key, laps, 20).as_text()
 
     paper, icy = (
         cli._scenario(argparse.Namespace(slope=slope, mu_s=mu_s, mu_w=mu_w))
         for slope, mu_s, mu_w in ((None, None, None), (20.0, 3.0, 0.6))
     )
-    assert hlo(cli._traced_terrain(paper)) == hlo(cli._traced_terrain(icy))
+    assert hlo(paper.traced_terrain()) == hlo(icy.traced_terrain())
     assert hlo(paper) != hlo(icy)  # as Python floats, constants of two programs
-    assert float(cli._traced_terrain(icy).terrain.mu_w) == np.float32(0.6)
+    assert float(icy.traced_terrain().terrain.mu_w) == np.float32(0.6)
+    # the learner's float settings likewise (sizes and modes shape the program)
+    one, other = (
+        Learner.for_scenario(paper.traced_terrain(), LearnerConfig(conflict_ratio=r).traced())
+        for r in (0.25, 0.0)
+    )
+    assert hlo(paper.traced_terrain(), one) == hlo(icy.traced_terrain(), other)
 
 
 def test_run_json_keys():
@@ -85,8 +94,12 @@ def test_run_json_keys():
     assert out["J_tot"] == pytest.approx(out["J_r"] + out["J_v"], rel=1e-6)
 
 
-def test_run_ga_json_keys():
-    proc = _run("run", "--controller", "ga", "--laps", "1", "--json")
+def test_run_ga_json_keys(shared_program):
+    # on the icy drive's terrain: with the values traced, the command's closed loop and its
+    # online step are the programs of tests/learn/test_learner.py's icy drive
+    args = ("--controller", "ga", "--laps", "1", "--slope", "20", "--mu-s", "3", "--mu-w", "0.6")
+    with shared_program("icy"), shared_program("icy-step"):
+        proc = _run("run", *args, "--json")
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     for key in (

@@ -64,7 +64,13 @@ def run_learner(
 ) -> dict:
     """Run the GA learner on ``scenario``; returns the summary (see ``terralearn run``),
     plus ``"result"`` (the batch :class:`RunResult`) and ``"learner"``. ``model`` is the
-    dynamics model structure (default :class:`~terralearn.learn.FrictionModel`)."""
+    dynamics model structure (default :class:`~terralearn.learn.FrictionModel`).
+
+    The terrain's values and the learner's float settings are traced
+    (:meth:`Scenario.traced_terrain`, :meth:`LearnerConfig.traced`): a run on another
+    terrain, or with another threshold or rate, reuses the compiled loop."""
+    config = (config or LearnerConfig()).traced()
+    scenario = scenario.traced_terrain()
     learner = Learner.for_scenario(scenario, config, model=model)
     result, wall = timed_simulate(scenario, learner, seed, laps)
     out = learner_summary(learner, scenario, result, seed, laps, wall)

@@ -74,5 +74,7 @@ def baseline_controller(params: BaselineParams | None = None) -> PolicyControlle
 def run_baseline(
     scenario: Scenario, seed: int, laps: int, params: BaselineParams | None = None
 ) -> tuple[RunResult, float]:
-    """A baseline run; returns the result and the wall time after compilation [s]."""
-    return timed_simulate(scenario, baseline_controller(params), seed, laps)
+    """A baseline run; returns the result and the wall time after compilation [s]. The
+    terrain's values are traced (:meth:`Scenario.traced_terrain`): a run on another terrain
+    reuses the compiled loop."""
+    return timed_simulate(scenario.traced_terrain(), baseline_controller(params), seed, laps)

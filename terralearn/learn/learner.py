@@ -23,6 +23,7 @@ compiled closed loop (``terralearn.experiment``). Design notes: ``docs/learner.m
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import equinox as eqx
@@ -242,6 +243,19 @@ class LearnerConfig(eqx.Module):
     range_margin: float = 1.0
     innovation_gate: float = 3.0
     gain_smoothing_time: float = 0.0
+
+    def traced(self) -> LearnerConfig:
+        """A copy with every float setting (thresholds, rates, times, weights' scales) as a
+        float32 array. Under :func:`equinox.filter_jit` a Python float is a constant of the
+        compiled loop, so a run with another value compiles it again; as arrays they are
+        traced, and the runs share one program (a sweep over a setting is a ``vmap``). The
+        static settings (sizes, horizons, modes) still shape the program."""
+        floats = {
+            field.name: jnp.float32(getattr(self, field.name))
+            for field in dataclasses.fields(self)
+            if not field.metadata.get("static") and isinstance(getattr(self, field.name), float)
+        }
+        return dataclasses.replace(self, **floats)
 
     @classmethod
     def paper(cls) -> LearnerConfig:
@@ -1020,7 +1034,7 @@ class Learner(eqx.Module):
             beta_chain = jnp.clip(ctx.dt / c.smoothing_time, 0.0, 1.0)
             # the smoothing starts afresh after one smoothing time (the GA's best jumps
             # about at first, and its chain with it) and the test runs after two
-            warmup = int(round(c.smoothing_time / float(ctx.dt)))
+            warmup = jnp.round(c.smoothing_time / ctx.dt).astype(jnp.int32)  # traced or not
             old_error = jnp.where(state.steps == warmup, jnp.inf, state.chain_error)
             # a step scores the chains only once the whitening variance rests on a few
             # residuals: just after an evidence reset it rests on one or two, and one

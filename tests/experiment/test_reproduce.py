@@ -111,28 +111,49 @@ def test_refuses_to_overwrite_and_force_gives_the_same_numbers(run_dir, tmp_path
     assert _results(run_dir) == before  # same seeds and configuration: same numbers
 
 
-@pytest.mark.parametrize(
-    "text, key",
-    [
-        ("[learner]\nwindw = 3\n", "learner.windw"),
-        ("[learner]\ncrossover_rate = 1.5\n", "learner.crossover_rate"),
-        ("[learner]\nconflict_ratio = 2.0\n", "learner.conflict_ratio"),
-        ("[learner]\nchallengers = -1\n", "learner.challengers"),
-        ("[learner]\nline_challengers = -2\n", "learner.line_challengers"),
-        ("[learner]\nline_ratio = 1.5\n", "learner.line_ratio"),
-        ("[learner]\nstall_speed = 1.5\n", "learner.stall_speed"),
-        ("[learner]\ninterval_floor = 0.05\n", "learner.interval_floor"),
-        ("[learner]\ninnovation_gate = 0.0\n", "learner.innovation_gate"),
-        ("[learner]\nrange_factor = 1.0\n", "learner.range_factor"),
-        ("[learner]\nrange_test = 1\n", "learner.range_test"),
-        ("[scenario]\nslope_deg = 75.0\n", "scenario.slope_deg"),
-        ("[scenario.vehicle]\nmass = -1.0\n", "scenario.vehicle.mass"),
-        ("[network]\nepisodes = 0\n", "network.episodes"),
-        ("[tables]\nx = 1\n", "tables"),
-        ("[run\n", "invalid TOML"),
-    ],
-)
-def test_config_errors_name_the_key(tmp_path, text, key):
+CONFIG_ERRORS = [
+    ("[learner]\nwindw = 3\n", "learner.windw"),
+    ("[learner]\ncrossover_rate = 1.5\n", "learner.crossover_rate"),
+    ("[learner]\nconflict_ratio = 2.0\n", "learner.conflict_ratio"),
+    ("[learner]\nchallengers = -1\n", "learner.challengers"),
+    ("[learner]\nline_challengers = -2\n", "learner.line_challengers"),
+    ("[learner]\nline_ratio = 1.5\n", "learner.line_ratio"),
+    ("[learner]\nstall_speed = 1.5\n", "learner.stall_speed"),
+    ("[learner]\ninterval_floor = 0.05\n", "learner.interval_floor"),
+    ("[learner]\ninnovation_gate = 0.0\n", "learner.innovation_gate"),
+    ("[learner]\nrange_factor = 1.0\n", "learner.range_factor"),
+    ("[learner]\nrange_test = 1\n", "learner.range_test"),
+    ("[scenario]\nslope_deg = 75.0\n", "scenario.slope_deg"),
+    ("[scenario.vehicle]\nmass = -1.0\n", "scenario.vehicle.mass"),
+    ("[network]\nepisodes = 0\n", "network.episodes"),
+    ("[tables]\nx = 1\n", "tables"),
+    ("[run\n", "invalid TOML"),
+]
+
+
+@pytest.mark.parametrize("text, key", CONFIG_ERRORS)
+def test_config_errors_name_the_key(tmp_path, capsys, text, key):
+    # the command's entry point in this process (its package is loaded already); the test
+    # below runs two of them as the command itself
+    from terralearn import cli
+
+    config = tmp_path / "bad.toml"
+    config.write_text(text)
+    out = tmp_path / "out"
+    handler = signal.getsignal(signal.SIGTERM)  # main() handles a kill as Ctrl-C
+    try:
+        code = cli.main(["reproduce", "--config", str(config), "--out", str(out)])
+    finally:
+        signal.signal(signal.SIGTERM, handler)
+    captured = capsys.readouterr()
+    assert code == 2 and captured.out == ""
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and key in lines[0]
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("text, key", [CONFIG_ERRORS[0], CONFIG_ERRORS[-1]])
+def test_config_errors_exit_2_from_the_command(tmp_path, text, key):
     config = tmp_path / "bad.toml"
     config.write_text(text)
     out = tmp_path / "out"

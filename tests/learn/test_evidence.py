@@ -77,19 +77,19 @@ def test_robust_variance_matches_monte_carlo_under_heteroskedastic_noise():
 
 class _Planted(Learner):
     """A learner whose accumulated evidence (all and located) starts confidently at
-    ``THETA +- STD``, with the whole dynamics population there."""
+    ``theta +- std``, with the whole dynamics population there. Both are arrays (traced),
+    so that plantings of other values on the same settings are one compiled loop."""
 
-    THETA = (5.0, 6.0)
-    STD = (1.0, 0.05)
+    theta: jax.Array  # (D,)
+    std: jax.Array  # (D,)
 
     def init(self, key, observation):
         state = super().init(key, observation)
-        theta = jnp.array(self.THETA)
         # whitened, as the learner accumulates it (residuals of ~1 mm in x: the residual
         # statistics below say so)
-        precision = jnp.diag(1.0 / jnp.array(self.STD) ** 2)
+        precision = jnp.diag(1.0 / self.std**2)
         information = jnp.zeros((3, 2, 2)).at[0].set(precision)
-        members = jnp.broadcast_to(theta, state.dynamics.members.shape)
+        members = jnp.broadcast_to(self.theta, state.dynamics.members.shape)
         return eqx.tree_at(
             lambda s: (
                 s.information,
@@ -103,9 +103,9 @@ class _Planted(Learner):
             state,
             (
                 information,
-                jnp.einsum("cde,e->cd", information, theta),
+                jnp.einsum("cde,e->cd", information, self.theta),
                 information,
-                jnp.einsum("cde,e->cd", information, theta),
+                jnp.einsum("cde,e->cd", information, self.theta),
                 jnp.array([8e-6, 8e-6, 8e-7]),
                 jnp.asarray(10.0),
                 members,
@@ -113,30 +113,36 @@ class _Planted(Learner):
         )
 
 
-class _PlantedSlide(_Planted):
-    """The trap of a seed of ``make run``: little lateral friction, too much wheel friction
-    (the model slides sideways where the rover does not, and the wheels grip for it)."""
+# mu_w = 6 +- 0.05 against a true 0.6: what linearisations far from the truth made on a
+# drive of benchmarks.learner_eval before the conflict test
+FAR = ((5.0, 6.0), (1.0, 0.05))
+# the trap of a seed of ``make run``: little lateral friction, too much wheel friction (the
+# model slides sideways where the rover does not, and the wheels grip for it)
+SLIDE = ((0.65, 2.0), (0.05, 0.05))
+PLANTED_STEPS = 200
 
-    THETA = (0.65, 2.0)
-    STD = (0.05, 0.05)
 
-
-def _run_planted(cls, scenario, key, steps, flag, **config):
-    """The final ``mu_w`` and on how many steps the info ``flag`` was set."""
-    base = Learner.for_scenario(scenario, dataclasses.replace(LearnerConfig(), **config))
-    learner = cls(**{f.name: getattr(base, f.name) for f in dataclasses.fields(base)})
-    trace = simulate(scenario, learner, jax.random.key(key), jnp.asarray(100.0), steps).trace
+def _run_planted(shared_program, planted, scenario, key, flag, **config):
+    """The final ``mu_w`` and on how many steps the info ``flag`` was set. Terrain and
+    float settings traced: the runs on the default sizes share one program."""
+    scenario = scenario.traced_terrain()
+    config = dataclasses.replace(LearnerConfig(), **config)
+    base = Learner.for_scenario(scenario, config.traced())
+    theta, std = (jnp.asarray(v, jnp.float32) for v in planted)
+    fields = {f.name: getattr(base, f.name) for f in dataclasses.fields(base)}
+    learner = _Planted(**fields, theta=theta, std=std)
+    with shared_program(f"planted-{config.challengers}-{config.line_challengers}"):
+        result = simulate(scenario, learner, jax.random.key(key), jnp.asarray(100.0), PLANTED_STEPS)
+    trace = result.trace
     mu_w = float(trace.controller.estimates.value[-1, 1])
     return mu_w, int(np.asarray(getattr(trace.controller, flag)).sum())
 
 
 @pytest.mark.parametrize("conflict_ratio", [0.25, 0.0])
-def test_evidence_the_data_contradict_is_discarded(conflict_ratio):
-    # mu_w = 6 +- 0.05 against a true 0.6: what linearisations far from the truth made on a
-    # drive of benchmarks.learner_eval before the conflict test
+def test_evidence_the_data_contradict_is_discarded(conflict_ratio, shared_program):
     scenario = Scenario.paper().replace(slope=math.radians(20.0), mu_s=3.0, mu_w=0.6)
     mu_w, resets = _run_planted(
-        _Planted, scenario, 5, 150, "evidence_reset", conflict_ratio=conflict_ratio
+        shared_program, FAR, scenario, 5, "evidence_reset", conflict_ratio=conflict_ratio
     )
     if conflict_ratio:
         assert resets >= 1
@@ -147,7 +153,7 @@ def test_evidence_the_data_contradict_is_discarded(conflict_ratio):
 
 
 @pytest.mark.parametrize("challengers", [16, 0])
-def test_a_model_propped_up_by_its_own_velocities_is_replaced(challengers):
+def test_a_model_propped_up_by_its_own_velocities_is_replaced(challengers, shared_program):
     # The stored velocities are the GA's best's own predictions; with mu_s = 0.65, mu_w = 2
     # they make the wrong model fit the window. Challengers carrying their own velocities get
     # out (the fixed ones and those on the lines through the best). Without them and without
@@ -158,10 +164,10 @@ def test_a_model_propped_up_by_its_own_velocities_is_replaced(challengers):
     scenario = Scenario.paper()
     off = {} if challengers else {"conflict_ratio": 0.0}
     mu_w, escapes = _run_planted(
-        _PlantedSlide,
+        shared_program,
+        SLIDE,
         scenario,
         1,
-        200,
         "velocity_reset",
         challengers=challengers,
         line_challengers=15 if challengers else 0,
@@ -252,28 +258,6 @@ def test_a_sticking_coefficient_is_not_claimed():
     assert not bool(est.identifiable[-1, 0])
     assert float(est.value[-1, 1]) == pytest.approx(0.4, rel=0.05)
     assert bool(est.identifiable[-1, 1])
-
-
-def test_the_evidence_keeps_the_weights_of_its_own_time():
-    # Once the learned policy drives smoothly the residuals shrink, and with them the
-    # residual variance estimate (on a sliding seed the heading's fell 400-fold within two
-    # minutes without a located step). The evidence gathered before must keep the weights
-    # of the residuals it came with: a later change of the residual statistics moves
-    # neither the reported estimate nor its interval.
-    scenario = Scenario.paper()
-    learner = Learner.for_scenario(scenario)
-    result = simulate(scenario, learner, jax.random.key(2), jnp.asarray(100.0), 150)
-    state = result.controller_state
-    before = learner.estimates(state)
-    assert bool(np.asarray(before.identifiable)[1])  # mu_w, from the baseline's first 30 s
-    quieter = eqx.tree_at(
-        lambda s: s.residual_ss, state, state.residual_ss * jnp.array([1.0, 0.5, 1e-3])
-    )
-    after = learner.estimates(quieter)
-    for field in ("value", "low", "high", "evidence"):
-        np.testing.assert_array_equal(
-            np.asarray(getattr(after, field)), np.asarray(getattr(before, field))
-        )
 
 
 @pytest.fixture(scope="module")

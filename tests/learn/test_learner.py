@@ -13,9 +13,12 @@ import pytest
 from terralearn import Scenario
 from terralearn.experiment import simulate
 from terralearn.experiment.learner_run import online_step_times
+from terralearn.experiment.run import default_steps
 from terralearn.learn import Learner, LearnerConfig, OnlineLearner
 
-STEPS = 450  # 90 s: the learned policy may act from 60 s on (min_learning_time)
+# the icy drive: `terralearn run --laps 1`'s step budget (four times the lap's 48 s), so that
+# the command's learner run on this terrain (tests/test_cli.py) is this module's program
+STEPS = default_steps(Scenario.paper(), 1)
 
 # The online tests of the icy drive compile two programs between them (the rover's
 # ``compiled_step`` and ``filter_jit(step)``, each with a NumPy float32 time): on one worker
@@ -25,16 +28,17 @@ ONLINE = pytest.mark.xdist_group("icy_online")
 
 
 @pytest.fixture(scope="module")
-def icy_run():
+def icy_run(shared_program):
     # A low-friction terrain the learner has never seen (not the paper's values): the
-    # wheels slip often, so mu_w is identifiable from a short drive. Its values are strongly
-    # typed float32 arrays (traced, as a sweep passes them), so that runs on other values of
-    # them reuse this run's compilation (the batch test's single runs).
-    scenario = Scenario.paper().replace(
-        slope=jnp.float32(math.radians(20.0)), mu_s=jnp.float32(3.0), mu_w=jnp.float32(0.6)
-    )
-    learner = Learner.for_scenario(scenario)
-    result = simulate(scenario, learner, jax.random.key(7), jnp.asarray(100.0), STEPS)
+    # wheels slip often, so mu_w is identifiable from a short drive. Its values and the
+    # learner's float settings are float32 arrays (traced, as `terralearn run` passes
+    # them), so that runs on other values of them reuse this run's compilation (the batch
+    # test's single runs, the gain filter's run, the command line's learner run).
+    scenario = Scenario.paper().replace(slope=math.radians(20.0), mu_s=3.0, mu_w=0.6)
+    scenario = scenario.traced_terrain()
+    learner = Learner.for_scenario(scenario, LearnerConfig().traced())
+    with shared_program("icy"):
+        result = simulate(scenario, learner, jax.random.key(7), jnp.asarray(100.0), STEPS)
     return scenario, learner, result
 
 
@@ -112,20 +116,22 @@ def test_same_seed_same_numbers(icy_run):
 
 
 @ONLINE
-def test_online_mode_gives_the_batch_numbers(icy_run):
+def test_online_mode_gives_the_batch_numbers(icy_run, shared_program):
     # The same learner stepped from Python once per control period on the same
     # measurements: identical up to float rounding (two XLA compilations) for 50 steps.
     scenario, learner, result = icy_run
     z = result.trace.measurement[:50]
-    _, actions = online_step_times(learner, scenario, jax.random.key(7), z)
+    with shared_program("icy-step"):  # the command line's learner run times this step
+        _, actions = online_step_times(learner, scenario, jax.random.key(7), z)
     np.testing.assert_allclose(actions, np.asarray(result.trace.action[:50]), atol=1e-4)
 
 
 @ONLINE
-def test_compiled_step_gives_the_filter_jit_actions(icy_run):
+def test_compiled_step_gives_the_filter_jit_actions(icy_run, shared_program):
     scenario, learner, result = icy_run
     online = OnlineLearner(learner=learner, scenario=scenario)
-    steps = (eqx.filter_jit(online.step), online.compiled_step())
+    with shared_program("icy-step"):
+        steps = (eqx.filter_jit(online.step), online.compiled_step())
     z = result.trace.measurement[:30]
     states = [online.init(jax.random.key(7), z[0]) for _ in steps]
     for k in range(30):
@@ -137,14 +143,15 @@ def test_compiled_step_gives_the_filter_jit_actions(icy_run):
 
 
 @ONLINE
-def test_online_state_keeps_its_types_so_the_step_compiles_once(icy_run):
+def test_online_state_keeps_its_types_so_the_step_compiles_once(icy_run, shared_program):
     # init's state and the state a step returns have the same dtypes and weak types: a
     # mismatch would make the rover's second call compile the whole step again (seconds)
     scenario, learner, result = icy_run
     online = OnlineLearner(learner=learner, scenario=scenario)
     z = result.trace.measurement[:2]
     state = online.init(jax.random.key(7), z[0])
-    after, _, _ = online.compiled_step()(state, z[1], np.float32(0.2))
+    with shared_program("icy-step"):
+        after, _, _ = online.compiled_step()(state, z[1], np.float32(0.2))
 
     def kinds(tree):
         return [(x.dtype, getattr(x, "weak_type", None), x.shape) for x in jax.tree.leaves(tree)]
@@ -221,14 +228,17 @@ def test_several_generations_per_control_step(icy_run):
 
 
 @pytest.mark.parametrize("smoothing", [0.0, 2.0])
-def test_acting_gains_follow_the_best_through_a_first_order_filter(smoothing, icy_run):
+def test_acting_gains_follow_the_best_through_a_first_order_filter(
+    smoothing, icy_run, shared_program
+):
     scenario = icy_run[0]
     if smoothing == 0.0:  # the default: the module's run
         trace = icy_run[2].trace
-    else:
-        config = dataclasses.replace(LearnerConfig(), gain_smoothing_time=smoothing)
+    else:  # the module's program (the setting is traced) on another key
+        config = dataclasses.replace(LearnerConfig(), gain_smoothing_time=smoothing).traced()
         learner = Learner.for_scenario(scenario, config)
-        trace = simulate(scenario, learner, jax.random.key(3), jnp.asarray(1.0), 40).trace
+        with shared_program("icy"):
+            trace = simulate(scenario, learner, jax.random.key(3), jnp.asarray(100.0), STEPS).trace
     best = np.asarray(trace.controller.gains)
     acting = np.asarray(trace.controller.acting_gains)
     np.testing.assert_array_equal(acting[0], best[0])
@@ -412,7 +422,7 @@ def test_neighbour_challengers_are_the_joint_pattern_around_the_best():
     assert top.max() <= 20.0
 
 
-def test_a_batch_of_rovers_gives_each_single_run_its_numbers(icy_run):
+def test_a_batch_of_rovers_gives_each_single_run_its_numbers(icy_run, shared_program):
     # vmap over seeds and terrains (the throughput benchmark's batch, where the model
     # calls merge the rovers into their row axis) against one rover at a time (the icy
     # drive's program: its terrain values are traced). The batched and the single
@@ -431,7 +441,8 @@ def test_a_batch_of_rovers_gives_each_single_run_its_numbers(icy_run):
     mu_w = jnp.array([1.0, 0.6])
     batch_actions, batch_values = jax.jit(jax.vmap(run))(keys, mu_w)
     for i in range(2):
-        actions, values = run(keys[i], mu_w[i])
+        with shared_program("icy"):
+            actions, values = run(keys[i], mu_w[i])
         np.testing.assert_allclose(np.asarray(batch_actions[i]), np.asarray(actions), atol=1e-4)
         np.testing.assert_allclose(np.asarray(batch_values[i]), np.asarray(values), rtol=1e-4)
     apart = np.abs(np.asarray(batch_values[0]) / np.asarray(batch_values[1]) - 1.0)
@@ -460,15 +471,38 @@ def test_the_on_device_summary_of_a_run_is_the_host_one(icy_run):
     np.testing.assert_allclose(device["K"], host["K"], rtol=1e-6)
 
 
+def test_the_evidence_keeps_the_weights_of_its_own_time(icy_run):
+    # Once the learned policy drives smoothly the residuals shrink, and with them the
+    # residual variance estimate (on a sliding seed the heading's fell 400-fold within two
+    # minutes without a located step). The evidence gathered before must keep the weights
+    # of the residuals it came with: a later change of the residual statistics moves
+    # neither the reported estimate nor its interval.
+    _, learner, result = icy_run
+    state = result.controller_state
+    before = learner.estimates(state)
+    assert bool(np.asarray(before.identifiable)[1])  # mu_w (the icy drive's wheels slip)
+    quieter = eqx.tree_at(
+        lambda s: s.residual_ss, state, state.residual_ss * jnp.array([1.0, 0.5, 1e-3])
+    )
+    after = learner.estimates(quieter)
+    for field in ("value", "low", "high", "evidence"):
+        np.testing.assert_array_equal(
+            np.asarray(getattr(after, field)), np.asarray(getattr(before, field))
+        )
+
+
 def test_a_reported_interval_is_never_narrower_than_the_floor(icy_run):
     scenario, learner, result = icy_run
     state = result.controller_state
-    floor = learner.config.interval_floor
-    est = learner.estimates(state)
-    bare_learner = eqx.tree_at(
-        lambda l: l.config, learner, dataclasses.replace(learner.config, interval_floor=0.0)
-    )
-    bare = bare_learner.estimates(state)
+
+    def with_floor(floor):
+        config = dataclasses.replace(learner.config, interval_floor=floor)
+        return eqx.tree_at(lambda l: l.config, learner, config).estimates(state)
+
+    # 2%, four times the default: above what the statistics alone claim at the end of this
+    # drive (+-0.55% on mu_w), as the default is on shorter drives (what made it needed)
+    floor = 0.02
+    est, bare = with_floor(floor), with_floor(0.0)
     ident = np.asarray(est.identifiable)
     assert ident[1] and floor > 0  # mu_w on the icy drive
     value, low, high = (np.asarray(x) for x in (est.value, est.low, est.high))
@@ -480,7 +514,7 @@ def test_a_reported_interval_is_never_narrower_than_the_floor(icy_run):
     assert np.all(np.asarray(bare.low) >= low - 1e-7) and np.all(
         np.asarray(bare.high) <= high + 1e-7
     )
-    # on this drive the statistics alone claim less than the floor (what made it needed)
+    # the statistics alone claim less than the floor: it widens mu_w's interval
     assert float(bare.high[1] - bare.low[1]) < float(high[1] - low[1])
     with pytest.raises(ValueError, match="interval_floor"):
         Learner.for_scenario(scenario, LearnerConfig(interval_floor=0.05))
