@@ -1,7 +1,8 @@
 """All of issue 6's benchmarks in one command: ``python -m benchmarks`` (or ``make bench``).
 
-Each part runs in its own process: online latency and memory pinned to one core (the
-rover's case), batch throughput and identification on every core this machine allows.
+Each part runs in its own process: online latency and memory pinned to one core each (the
+rover's case; side by side where there are two cores), then batch throughput and
+identification on every core this machine allows.
 Writes ``benchmarks/RESULTS.md`` and two plots beside it; prints the report.
 Option: ``--out FILE``.
 """
@@ -22,24 +23,26 @@ HERE = Path(__file__).parent
 PAPER_STEP_MS, PAPER_STEP_STD, PAPER_TOTAL_S = 330.0, 123.0, 1244.1
 
 
-def _part(module: str, one_core: bool, env: dict) -> tuple[object, float]:
-    with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
-        path = f.name
+def _start(module: str, core: int | None, env: dict):
+    """Start part ``module`` in its own process, pinned to ``core`` (``None``: every core)."""
+    fd, path = tempfile.mkstemp(suffix=".json")
+    os.close(fd)
     preexec = None
-    if one_core and hasattr(os, "sched_setaffinity"):
-        core = min(os.sched_getaffinity(0))
+    if core is not None:
 
         def preexec():
             os.sched_setaffinity(0, {core})
 
-    start = time.perf_counter()
-    subprocess.run(
-        [sys.executable, "-m", f"benchmarks.{module}", path],
-        check=True,
-        cwd=HERE.parent,
-        preexec_fn=preexec,
-        env=env,
-    )
+    command = [sys.executable, "-m", f"benchmarks.{module}", path]
+    proc = subprocess.Popen(command, cwd=HERE.parent, preexec_fn=preexec, env=env)
+    return proc, path, time.perf_counter()
+
+
+def _finish(handle) -> tuple[object, float]:
+    """Wait for a part; its results and its wall time [s]."""
+    proc, path, start = handle
+    if proc.wait() != 0:
+        raise subprocess.CalledProcessError(proc.returncode, proc.args)
     wall = time.perf_counter() - start
     with open(path) as f:
         data = json.load(f)
@@ -106,12 +109,14 @@ def _report(results, walls, plots, machine) -> list[str]:
         "Command: `python -m benchmarks` (all parts; `make bench` runs the same).  ",
         f"Date: {datetime.date.today().isoformat()}. Machine: {machine}.  ",
         "Wall time of each part: "
-        + ", ".join(f"{k} {v:.0f} s" for k, v in walls.items())
-        + f" (total {sum(walls.values()):.0f} s).",
+        + ", ".join(f"{k} {v:.0f} s" for k, v in walls.items() if k != "total")
+        + " (latency and memory side by side, one core each, where there are two cores; "
+        + f"the whole command {walls['total']:.0f} s).",
         "",
         "## 1. Online step latency (one core, after compilation)",
         "",
-        "`python -m benchmarks.latency OUT.json` pinned to one core. One Python call per control "
+        "`python -m benchmarks.latency OUT.json` pinned to one core (the memory part runs on "
+        "another meanwhile, where there is one). One Python call per control "
         "period on replayed measurements of a baseline drive (paper scenario).",
         "",
         "| implementation | configuration | steps | compile [s] | median [ms] | p99 [ms] | max [ms] |",
@@ -244,21 +249,31 @@ def main(argv=None):
 
     env = dict(os.environ)
     env.setdefault("JAX_COMPILATION_CACHE_DIR", str(HERE.parent / ".cache" / "jax"))
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [None]
     results, walls = {}, {}
-    for name, one_core in (
-        ("latency", True),
-        ("throughput", False),
-        ("identification", False),
-        ("memory", True),
-    ):
+    begin = time.perf_counter()
+
+    def part(name, core, part_env=env):
         print(f"benchmarks: {name} ...", file=sys.stderr, flush=True)
-        part_env = env
-        if name == "throughput":  # one host device per core: the batch can be sharded
-            cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
-            flags = env.get("XLA_FLAGS", "")
-            flag = f"--xla_force_host_platform_device_count={cores}"
-            part_env = dict(env, XLA_FLAGS=f"{flags} {flag}".strip())
-        results[name], walls[name] = _part(name, one_core, part_env)
+        return _start(name, core, part_env)
+
+    # the two one-core parts (the rover's case) side by side, one core each, where there are
+    # two; then the parts that use every core, one after the other
+    one_core = [("latency", cores[0]), ("memory", cores[-1])]
+    if len(cores) > 1:
+        handles = [(name, part(name, core)) for name, core in one_core]
+        for name, handle in handles:
+            results[name], walls[name] = _finish(handle)
+    else:
+        for name, core in one_core:
+            results[name], walls[name] = _finish(part(name, core))
+    # throughput: one host device per core, so that the batch can be sharded
+    flags = env.get("XLA_FLAGS", "")
+    flag = f"--xla_force_host_platform_device_count={len(cores)}"
+    sharded = dict(env, XLA_FLAGS=f"{flags} {flag}".strip())
+    results["throughput"], walls["throughput"] = _finish(part("throughput", None, sharded))
+    results["identification"], walls["identification"] = _finish(part("identification", None))
+    walls["total"] = time.perf_counter() - begin
     out = Path(args.out)
     plots = _plots(results["latency"], results["throughput"], out.parent)
     text = "\n".join(_report(results, walls, plots, _machine())) + "\n"

@@ -46,10 +46,12 @@ def _batch(scenario, learner, steps):
 
 CONFIGS = {
     "default": (LearnerConfig, (1, 64)),
-    "paper": (LearnerConfig.paper, (1, 64, 1024)),
+    "paper": (LearnerConfig.paper, (1, 64)),
 }
 #: configurations also run with the batch sharded over the host devices, at these sizes
-SHARDED = {"paper": (1024,)}
+#: (none by default: the sweep's chunks below beat it, ``docs/learner.md`` section 12, and
+#: each row is one more compilation of the loop, 35-45 s)
+SHARDED: dict[str, tuple[int, ...]] = {}
 #: configurations also run through ``terralearn.experiment.batch.sweep`` (split over the
 #: host devices, each device's share in chunks of ``CHUNK`` rovers), at these sizes
 SWEPT = {"paper": (1024,), "default": (1024,)}
