@@ -1,8 +1,8 @@
 """All of issue 6's benchmarks in one command: ``python -m benchmarks`` (or ``make bench``).
 
-Each part runs in its own process: online latency and memory pinned to one core each (the
-rover's case; side by side where there are two cores), then batch throughput and
-identification on every core this machine allows.
+Each part runs in its own process, one after another: online latency and memory pinned to
+one core (the rover's case), batch throughput and identification on every core this machine
+allows.
 Writes ``benchmarks/RESULTS.md`` and two plots beside it; prints the report.
 Option: ``--out FILE``.
 """
@@ -110,13 +110,11 @@ def _report(results, walls, plots, machine) -> list[str]:
         f"Date: {datetime.date.today().isoformat()}. Machine: {machine}.  ",
         "Wall time of each part: "
         + ", ".join(f"{k} {v:.0f} s" for k, v in walls.items() if k != "total")
-        + " (latency and memory side by side, one core each, where there are two cores; "
-        + f"the whole command {walls['total']:.0f} s).",
+        + f" (the whole command {walls['total']:.0f} s).",
         "",
         "## 1. Online step latency (one core, after compilation)",
         "",
-        "`python -m benchmarks.latency OUT.json` pinned to one core (the memory part runs on "
-        "another meanwhile, where there is one). One Python call per control "
+        "`python -m benchmarks.latency OUT.json` pinned to one core. One Python call per control "
         "period on replayed measurements of a baseline drive (paper scenario).",
         "",
         "| implementation | configuration | steps | compile [s] | median [ms] | p99 [ms] | max [ms] |",
@@ -257,16 +255,12 @@ def main(argv=None):
         print(f"benchmarks: {name} ...", file=sys.stderr, flush=True)
         return _start(name, core, part_env)
 
-    # the two one-core parts (the rover's case) side by side, one core each, where there are
-    # two; then the parts that use every core, one after the other
-    one_core = [("latency", cores[0]), ("memory", cores[-1])]
-    if len(cores) > 1:
-        handles = [(name, part(name, core)) for name, core in one_core]
-        for name, handle in handles:
-            results[name], walls[name] = _finish(handle)
-    else:
-        for name, core in one_core:
-            results[name], walls[name] = _finish(part(name, core))
+    # one part at a time: the two one-core parts (the rover's case) pinned to one core, then
+    # the parts that use every core. (Beside a second step loop pinned to the other core, the
+    # paper's step took 1.6-1.7 ms against 0.92-0.96 ms alone, stop 28, AMD EPYC host: the two
+    # cores of this project's hosts do not time independently.)
+    for name in ("latency", "memory"):
+        results[name], walls[name] = _finish(part(name, cores[0]))
     # throughput: one host device per core, so that the batch can be sharded
     flags = env.get("XLA_FLAGS", "")
     flag = f"--xla_force_host_platform_device_count={len(cores)}"
