@@ -70,12 +70,13 @@ def run_learner(
     (:meth:`Scenario.traced_terrain`, :meth:`LearnerConfig.traced`): a run on another
     terrain, or with another threshold or rate, reuses the compiled loop."""
     config = (config or LearnerConfig()).traced()
-    scenario = scenario.traced_terrain()
-    learner = Learner.for_scenario(scenario, config, model=model)
-    result, wall = timed_simulate(scenario, learner, seed, laps)
+    traced = scenario.traced_terrain()
+    learner = Learner.for_scenario(traced, config, model=model)
+    result, wall = timed_simulate(traced, learner, seed, laps)
+    # the convergence times against the true values as given, not their float32 roundings
     out = learner_summary(learner, scenario, result, seed, laps, wall)
     if time_online:
-        out.update(learner_online_summary(learner, scenario, result, seed))
+        out.update(learner_online_summary(learner, traced, result, seed))
     out["result"] = result
     out["learner"] = learner
     return out
