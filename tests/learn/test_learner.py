@@ -491,6 +491,21 @@ def test_the_evidence_keeps_the_weights_of_its_own_time(icy_run):
         )
 
 
+def test_traced_settings_give_the_numbers_of_constant_ones(icy_run):
+    # the fixture's settings are float32 arrays (LearnerConfig.traced); as Python floats,
+    # constants of the program, the learner reports the same from the same state
+    _, learner, result = icy_run
+    state = result.controller_state
+    assert isinstance(learner.config.conflict_ratio, jax.Array)
+    constant = eqx.tree_at(lambda l: l.config, learner, LearnerConfig())
+    assert isinstance(constant.config.conflict_ratio, float)
+    traced, plain = learner.estimates(state), constant.estimates(state)
+    for field in ("value", "low", "high", "identifiable"):
+        np.testing.assert_allclose(
+            np.asarray(getattr(traced, field)), np.asarray(getattr(plain, field)), rtol=1e-6
+        )
+
+
 def test_a_reported_interval_is_never_narrower_than_the_floor(icy_run):
     scenario, learner, result = icy_run
     state = result.controller_state
