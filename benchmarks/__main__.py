@@ -23,8 +23,10 @@ HERE = Path(__file__).parent
 PAPER_STEP_MS, PAPER_STEP_STD, PAPER_TOTAL_S = 330.0, 123.0, 1244.1
 
 
-def _start(module: str, core: int | None, env: dict):
-    """Start part ``module`` in its own process, pinned to ``core`` (``None``: every core)."""
+def _part(module: str, core: int | None, env: dict) -> tuple[object, float]:
+    """Run part ``module`` in its own process, pinned to ``core`` (``None``: every core);
+    its results and its wall time [s]."""
+    print(f"benchmarks: {module} ...", file=sys.stderr, flush=True)
     fd, path = tempfile.mkstemp(suffix=".json")
     os.close(fd)
     preexec = None
@@ -33,16 +35,14 @@ def _start(module: str, core: int | None, env: dict):
         def preexec():
             os.sched_setaffinity(0, {core})
 
-    command = [sys.executable, "-m", f"benchmarks.{module}", path]
-    proc = subprocess.Popen(command, cwd=HERE.parent, preexec_fn=preexec, env=env)
-    return proc, path, time.perf_counter()
-
-
-def _finish(handle) -> tuple[object, float]:
-    """Wait for a part; its results and its wall time [s]."""
-    proc, path, start = handle
-    if proc.wait() != 0:
-        raise subprocess.CalledProcessError(proc.returncode, proc.args)
+    start = time.perf_counter()
+    subprocess.run(
+        [sys.executable, "-m", f"benchmarks.{module}", path],
+        check=True,
+        cwd=HERE.parent,
+        preexec_fn=preexec,
+        env=env,
+    )
     wall = time.perf_counter() - start
     with open(path) as f:
         data = json.load(f)
@@ -250,23 +250,21 @@ def main(argv=None):
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [None]
     results, walls = {}, {}
     begin = time.perf_counter()
-
-    def part(name, core, part_env=env):
-        print(f"benchmarks: {name} ...", file=sys.stderr, flush=True)
-        return _start(name, core, part_env)
-
-    # one part at a time: the two one-core parts (the rover's case) pinned to one core, then
-    # the parts that use every core. (Beside a second step loop pinned to the other core, the
-    # paper's step took 1.6-1.7 ms against 0.92-0.96 ms alone, stop 28, AMD EPYC host: the two
-    # cores of this project's hosts do not time independently.)
-    for name in ("latency", "memory"):
-        results[name], walls[name] = _finish(part(name, cores[0]))
     # throughput: one host device per core, so that the batch can be sharded
     flags = env.get("XLA_FLAGS", "")
     flag = f"--xla_force_host_platform_device_count={len(cores)}"
     sharded = dict(env, XLA_FLAGS=f"{flags} {flag}".strip())
-    results["throughput"], walls["throughput"] = _finish(part("throughput", None, sharded))
-    results["identification"], walls["identification"] = _finish(part("identification", None))
+    # one part at a time: the two one-core parts (the rover's case) pinned to one core, then
+    # the parts that use every core. (Beside a second step loop pinned to the other core, the
+    # paper's step took 1.6-1.7 ms against 0.92-0.96 ms alone, stop 28, AMD EPYC host: the two
+    # cores of this project's hosts do not time independently.)
+    for name, core, part_env in (
+        ("latency", cores[0], env),
+        ("memory", cores[0], env),
+        ("throughput", None, sharded),
+        ("identification", None, env),
+    ):
+        results[name], walls[name] = _part(name, core, part_env)
     walls["total"] = time.perf_counter() - begin
     out = Path(args.out)
     plots = _plots(results["latency"], results["throughput"], out.parent)
