@@ -45,6 +45,14 @@ def _finite_list(text):
     return [_finite(part) for part in text.split(",")]
 
 
+def _setting_values(text):
+    """``KEY=V1,V2,...``: a learner setting and its values."""
+    key, sep, values = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"must be KEY=V1,V2,..., got {text!r}")
+    return key.strip(), _finite_list(values)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="terralearn", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -83,6 +91,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FILE.toml",
         help="a reproduce configuration: its [scenario], [baseline] and [learner] tables (the"
         " grid replaces the terrain; [run] and [network] do not apply)",
+    )
+    sw.add_argument(
+        "--vary",
+        type=_setting_values,
+        action="append",
+        metavar="KEY=V1,V2,...",
+        help="--controller ga: run the learner with each of these values of a scalar setting"
+        " (repeatable: every combination), all in one compiled program",
     )
     sw.add_argument("--chunk", type=_integer, default=64, help="runs vmapped together (64)")
     sw.add_argument("--cores", type=_integer, help="CPU cores to use (default: all usable)")
@@ -311,6 +327,13 @@ def _validate_sweep(args) -> None:
         )
     if args.cores is not None and args.cores < 1:
         raise UsageError(f"argument --cores: must be >= 1, got {args.cores}")
+    if args.vary:
+        if args.controller != "ga":
+            raise UsageError("argument --vary: varies the learner; needs --controller ga")
+        keys = [key for key, _ in args.vary]
+        twice = sorted({key for key in keys if keys.count(key) > 1})
+        if twice:
+            raise UsageError(f"argument --vary: {twice[0]} given twice")
     bad = [v for v in args.slope or () if not 0.0 <= v < 60.0]
     if bad:
         raise UsageError(f"argument --slope: must be in [0, 60) degrees, got {bad[0]}")
@@ -349,6 +372,14 @@ def _sweep(args) -> int:
                         "argument --learner: paper, but --config has a [learner] table"
                     )
         learner = LearnerConfig.paper()
+    settings = None
+    if args.vary:
+        from .experiment import config as experiment_config
+
+        try:
+            settings = experiment_config.learner_grid(learner, dict(args.vary))
+        except experiment_config.ConfigError as error:
+            raise UsageError(f"argument --vary: {error}") from None
     _enable_compilation_cache()
     terrain = config.scenario.terrain  # float32 leaves: rounded back to what a user wrote
     terrains = terrain_grid(
@@ -365,6 +396,7 @@ def _sweep(args) -> int:
         config=learner,
         scenario=config.scenario,
         baseline=config.baseline,
+        settings=settings,
         chunk=args.chunk,
     )
     if args.out is not None:
@@ -383,6 +415,7 @@ def _sweep(args) -> int:
         "config": args.config,
         "learner": args.learner,
         "terrains": len(terrains),
+        "settings": settings or [{}],
         "seeds": seeds,
         "laps": args.laps,
         "devices": len(jax.devices()),
@@ -409,11 +442,13 @@ def _print_sweep(info, terrains, rows, out) -> None:
         f"terralearn sweep: controller={info['controller']}"
         + (f" learner={info['learner']}" if info["controller"] == "ga" else "")
         + f" {info['terrains']} terrain(s) x "
-        f"{len(info['seeds'])} seed(s) x {info['laps']} lap(s), {info['devices']} device(s), "
+        + (f"{len(info['settings'])} setting(s) x " if len(info["settings"]) > 1 else "")
+        + f"{len(info['seeds'])} seed(s) x {info['laps']} lap(s), {info['devices']} device(s), "
         f"chunks of {info['chunk']}; after compilation: {walls}"
     )
     ga = info["controller"] == "ga"
-    header = ["slope", "mu_s", "mu_w", "laps (min)", "J_tot baseline, median"]
+    varied = list(info["settings"][0])
+    header = ["slope", "mu_s", "mu_w", *varied, "laps (min)", "J_tot baseline, median"]
     if ga:
         header += [
             "J ratio, median (max)",
@@ -425,11 +460,14 @@ def _print_sweep(info, terrains, rows, out) -> None:
         ]
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
-    for t, terrain in enumerate(terrains):
-        mine = [r for r in rows if r["terrain"] == t]
+    groups = [(t, k) for t in range(len(terrains)) for k in range(len(info["settings"]))]
+    for t, k in groups:
+        terrain, setting = terrains[t], info["settings"][k]
+        mine = [r for r in rows if r["terrain"] == t and r.get("setting", 0) == k]
         laps = min(r["laps"] for r in mine)
         base = np.median([r.get("J_tot_baseline", r["J_tot"]) for r in mine])
         cells = [f"{terrain['slope_deg']:g}", f"{terrain['mu_s']:g}", f"{terrain['mu_w']:g}"]
+        cells += [f"{setting[key]:g}" for key in varied]
         cells += [f"{laps}", f"{base:.2f}"]
         if ga:
             ratio = np.array([r["J_ratio"] for r in mine])

@@ -153,6 +153,12 @@ def test_nn_trains_saves_and_reloads_the_same_network(tmp_path):
         (["--out", "results.csv"], "--out"),
         (["--out", "/nonexistent/dir/r.parquet"], "--out"),
         (["--out", "pyproject.toml.parquet", "--seeds", "x"], "--seeds"),
+        (["--vary", "conflict_ratio"], "--vary"),
+        (["--vary", "conflict_ratio=0.1,x"], "--vary"),
+        (["--vary", "conflict_ratio=0.1", "--controller", "baseline"], "--vary"),
+        (["--vary", "line_ratio=0.8", "--vary", "line_ratio=0.9"], "--vary"),
+        (["--vary", "window=4,6"], "--vary"),
+        (["--vary", "conflict_ratio=0.2,1.5"], "--vary"),
     ],
 )
 def test_bad_sweep_input_is_one_line_exit_2(args, name):
@@ -208,10 +214,27 @@ def test_sweep_writes_one_row_per_run_and_each_is_that_single_run(tmp_path):
 
 def test_sweep_of_the_learner_reports_it_beside_the_baseline():
     args = ["--controller", "ga", "--seeds", "2", "--laps", "1", "--mu-w", "1,0.6", "--json"]
-    proc = _run("sweep", *args)
+    # two values of the interval floor in one compiled sweep: it widens the reported
+    # intervals and changes nothing the learner does (docs/learner.md section 4)
+    proc = _run("sweep", *args, "--vary", "interval_floor=0.005,0.04")
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
-    assert set(out["wall_s"]) == {"baseline", "ga"} and len(out["runs"]) == 4
+    assert out["settings"] == [{"interval_floor": 0.005}, {"interval_floor": 0.04}]
+    assert set(out["wall_s"]) == {"baseline", "ga"} and len(out["runs"]) == 8
+    runs = {(r["mu_w"], r["seed"], r["interval_floor"]): r for r in out["runs"]}
+    assert {r["setting"] for r in out["runs"]} == {0, 1} and len(runs) == 8
+    for mu_w in (1.0, 0.6):
+        for seed in (0, 1):
+            tight, floored = runs[mu_w, seed, 0.005], runs[mu_w, seed, 0.04]
+            for key in ("J_tot_full", "J_tot_baseline", "mu_s_hat", "mu_w_hat", "T_c_control"):
+                assert floored[key] == pytest.approx(tight[key], rel=1e-6, nan_ok=True), key
+            assert floored["K"] == pytest.approx(tight["K"], rel=1e-6)
+            assert floored["mu_w_identifiable"] == tight["mu_w_identifiable"]
+            # each run has its own floor: the half-width is the larger of the two
+            half = (tight["mu_w_high"] - tight["mu_w_low"]) / 2
+            wide = (floored["mu_w_high"] - floored["mu_w_low"]) / 2
+            assert wide == pytest.approx(max(half, 0.04 * abs(tight["mu_w_hat"])), rel=1e-4)
+            assert half < 0.04 * tight["mu_w_hat"] < wide * (1 + 1e-4)
     for run in out["runs"]:
         # the ratio is the learner's J over [0, T_f] against the baseline's on that drive
         assert run["J_ratio"] == pytest.approx(run["J_tot_full"] / run["J_tot_baseline"])

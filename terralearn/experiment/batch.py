@@ -219,6 +219,7 @@ def campaign(
     config=None,
     scenario=None,
     baseline=None,
+    settings: Sequence[dict] | None = None,
     **options,
 ):
     """``terralearn sweep``: the paper scenario on each terrain (``slope_deg``, ``mu_s``,
@@ -227,12 +228,19 @@ def campaign(
     learner's (a :class:`~terralearn.learn.LearnerConfig`; default ``LearnerConfig()``),
     ``scenario`` the scenario whose terrain the grid replaces (default the paper's) and
     ``baseline`` the baseline's parameters (default ``BaselineParams()``).
+    ``settings`` (``"ga"`` only) is a list of overrides of ``config``'s scalar settings
+    (``{"conflict_ratio": 0.1}``; :func:`~terralearn.experiment.config.learner_grid` builds
+    the combinations of a grid): the learner runs every terrain with each of them, as one
+    compiled program (a setting that differs between runs is traced, one value per run),
+    and each learner run's row names its setting (``setting``, its index, and the
+    overridden values).
     Returns ``(rows, walls)``: one dict per run (terrain, seed, the metrics and, for the
     learner, its convergence times, final estimates and gains) and the wall time of each
     batch after compilation [s]. ``options`` go to :func:`sweep`."""
+    import dataclasses
     import math
 
-    from ..learn import Learner
+    from ..learn import Learner, LearnerConfig
     from ..scenario import Scenario
     from .learner_run import learner_result
     from .run import baseline_controller
@@ -243,37 +251,58 @@ def campaign(
         for t in terrains
     ]
     seeds = [int(s) for s in seeds]
+    if settings is not None and controller != "ga":
+        raise ValueError("campaign: settings vary the learner; the controller is not 'ga'")
+    settings = [dict(s) for s in settings or [{}]]
     baselines = [baseline_controller(baseline)] * len(scenarios)
     base, base_wall = sweep(scenarios, baselines, seeds, laps, **options)
     walls = {"baseline": base_wall}
     learned = None
     if controller == "ga":
-        learners = [Learner.for_scenario(s, config, baseline=baseline) for s in scenarios]
+        config = config or LearnerConfig()
+        # run r drives terrain r // len(settings) with setting r % len(settings)
+        pairs = [(t, v) for t in range(len(scenarios)) for v in range(len(settings))]
+        learners = [
+            Learner.for_scenario(
+                scenarios[t], dataclasses.replace(config, **settings[v]), baseline=baseline
+            )
+            for t, v in pairs
+        ]
         names = learners[0].model.names
         learned, walls["ga"] = sweep(
-            scenarios, learners, seeds, laps, summary=learner_result, **options
+            [scenarios[t] for t, _ in pairs],
+            learners,
+            seeds,
+            laps,
+            summary=learner_result,
+            **options,
         )
+    else:
+        pairs = [(t, 0) for t in range(len(scenarios))]
     rows = []
-    for t, terrain in enumerate(terrains):
+    for r, (t, v) in enumerate(pairs):
         for j, seed in enumerate(seeds):
-            row = {"terrain": t, **terrain, "seed": seed, **_metrics(base.metrics, t, j)}
+            row = {"terrain": t, **terrains[t]}
+            if learned is not None:
+                row.update({"setting": v, **settings[v]})
+            row.update({"seed": seed, **_metrics(base.metrics, t, j)})
             rows.append(row)
             if learned is None:
                 continue
             baseline_j = row["J_tot"]
             row.update({f"{k}_baseline": v for k, v in _metrics(base.metrics, t, j).items()})
             # the learner's J over [T_c, T_f] as the paper's, and over [0, T_f] (_full)
-            row.update(_metrics(learned["metrics"], t, j))
-            full = _metrics(learned["metrics_full"], t, j)
+            row.update(_metrics(learned["metrics"], r, j))
+            full = _metrics(learned["metrics_full"], r, j)
             row.update({f"{k}_full": full[k] for k in ("J_r", "J_v", "J_tot")})
             row["J_ratio"] = full["J_tot"] / baseline_j if baseline_j > 0 else float("nan")
             for key in ("T_c_dynamics", "T_c_control", "switch_time_s", "learned_fraction"):
-                row[key] = float(learned[key][t, j])
+                row[key] = float(learned[key][r, j])
             for i, name in enumerate(names):
                 for key, field in (("hat", "value"), ("low", "low"), ("high", "high")):
-                    row[f"{name}_{key}"] = float(learned[field][t, j, i])
-                row[f"{name}_identifiable"] = bool(learned["identifiable"][t, j, i])
-            row["K"] = np.asarray(learned["K"][t, j]).ravel().tolist()
+                    row[f"{name}_{key}"] = float(learned[field][r, j, i])
+                row[f"{name}_identifiable"] = bool(learned["identifiable"][r, j, i])
+            row["K"] = np.asarray(learned["K"][r, j]).ravel().tolist()
     return rows, walls
 
 

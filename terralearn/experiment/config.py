@@ -233,7 +233,12 @@ def parse(data: dict) -> ExperimentConfig:
     if "scenario" in data:
         changes["scenario"] = _scenario(data["scenario"])
     config = dataclasses.replace(config, **changes)
-    learner = config.learner
+    _check_learner(config.learner)
+    return config
+
+
+def _check_learner(learner: LearnerConfig) -> None:
+    """The checks that tie two learner settings together."""
     for size in ("dynamics_size", "control_size"):
         if learner.elite > getattr(learner, size):
             raise ConfigError(f"learner.elite: must be <= learner.{size}, got {learner.elite}")
@@ -246,7 +251,42 @@ def parse(data: dict) -> ExperimentConfig:
         raise ConfigError(
             f"learner.innovation_gate: must be > 0 (inf: off), got {learner.innovation_gate}"
         )
-    return config
+
+
+def varied_settings(learner: LearnerConfig) -> tuple[str, ...]:
+    """The learner settings one compiled sweep can vary: the scalar ones that are not
+    static (thresholds, rates, times, factors). The static ones (sizes, horizons, modes)
+    shape the compiled program."""
+    return tuple(
+        f.name
+        for f in dataclasses.fields(learner)
+        if not f.metadata.get("static")
+        and isinstance(getattr(learner, f.name), float | np.floating)
+    )
+
+
+def learner_grid(learner: LearnerConfig, grid: dict[str, list]) -> list[dict[str, float]]:
+    """Every combination of the values in ``grid`` (setting -> values), as the overrides of
+    ``learner`` that each run of a sweep takes, in order (the last setting varies fastest).
+    Each combination is checked as a ``[learner]`` table would be; a setting that is not
+    among :func:`varied_settings` or a bad value raises :class:`ConfigError` naming it."""
+    import itertools
+
+    known = varied_settings(learner)
+    for key, values in grid.items():
+        if key not in known:
+            static = any(f.name == key for f in dataclasses.fields(learner))
+            why = "a static or non-scalar setting (it shapes the program)" if static else "unknown"
+            raise ConfigError(f"learner.{key}: {why}; a sweep varies {', '.join(known)}")
+        if not values:
+            raise ConfigError(f"learner.{key}: no values")
+        for value in values:
+            _check_learner(_replace("learner", learner, {key: value}))
+    names = list(grid)
+    combos = [dict(zip(names, c, strict=True)) for c in itertools.product(*grid.values())]
+    for combo in combos:
+        _check_learner(_replace("learner", learner, combo))
+    return [{k: float(v) for k, v in combo.items()} for combo in combos]
 
 
 def load(path: str | Path) -> ExperimentConfig:

@@ -188,6 +188,32 @@ def test_config_parse_applies_every_table():
     assert config.to_dict()["learner"]["state_weights"] == [1.0, 1.0, 0.0, 0.0, 1.0, 0.0]
 
 
+def test_learner_grid_is_every_combination_checked_as_a_learner_table():
+    learner = experiment_config.LearnerConfig()
+    grid = experiment_config.learner_grid(
+        learner, {"conflict_ratio": [0.1, 0.25], "line_ratio": [0.8, 0.85, 0.9]}
+    )
+    assert grid == [
+        {"conflict_ratio": c, "line_ratio": r} for c in (0.1, 0.25) for r in (0.8, 0.85, 0.9)
+    ]
+    varied = experiment_config.varied_settings(learner)
+    assert "interval_floor" in varied and "window" not in varied and "state_weights" not in varied
+    for grid, message in (
+        ({"window": [4.0, 6.0]}, "learner.window: a static or non-scalar setting"),
+        ({"state_weights": [1.0]}, "learner.state_weights: a static or non-scalar setting"),
+        ({"speed": [1.0]}, "learner.speed: unknown"),
+        ({"conflict_ratio": [0.5, 2.0]}, "learner.conflict_ratio: must be <= 1, got 2.0"),
+        # a combination that breaks a check between two settings
+        (
+            {"interval_floor": [0.01, 0.06]},
+            "learner.interval_floor: must be < learner.identifiable_rel_width",
+        ),
+    ):
+        with pytest.raises(experiment_config.ConfigError) as error:
+            experiment_config.learner_grid(learner, grid)
+        assert str(error.value).startswith(message), error.value
+
+
 def test_unwritable_output_is_refused(tmp_path):
     not_a_folder = tmp_path / "file.txt"
     not_a_folder.write_text("x")
