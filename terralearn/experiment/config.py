@@ -261,7 +261,8 @@ def varied_settings(learner: LearnerConfig) -> tuple[str, ...]:
         f.name
         for f in dataclasses.fields(learner)
         if not f.metadata.get("static")
-        and isinstance(getattr(learner, f.name), float | np.floating)
+        and not isinstance(getattr(learner, f.name), bool | int | str)
+        and np.ndim(getattr(learner, f.name)) == 0
     )
 
 

@@ -72,6 +72,32 @@ def test_only_the_leaves_that_differ_between_terrains_are_stacked():
     assert shared_l.config.dynamics_size == 8
 
 
+def test_every_setting_a_sweep_varies_is_one_traced_leaf_of_one_program():
+    import dataclasses
+
+    from terralearn.experiment.batch import _pick
+    from terralearn.experiment.config import learner_grid, varied_settings
+
+    config = LearnerConfig()
+    names = varied_settings(config)
+    # another value of every one of them at once, each checked as a [learner] table would be
+    (other,) = learner_grid(config, {n: [0.5 * float(getattr(config, n)) + 0.01] for n in names})
+    learners = [
+        Learner.for_scenario(PAPER, c) for c in (config, dataclasses.replace(config, **other))
+    ]
+    shared, stacked = split_shared(learners)
+    for name in names:
+        assert getattr(shared.config, name) is None, name
+        assert getattr(stacked.config, name).shape == (2,), name
+    # and the closed loop traces with all of them traced (a Python branch on one would fail)
+    key = jax.random.key(0)
+    out = jax.eval_shape(
+        jax.vmap(lambda i: simulate(PAPER, _pick(shared, stacked, i), key, jnp.asarray(1.0), 5)),
+        jnp.arange(2),
+    )
+    assert out.metrics.J_tot.shape == (2,)
+
+
 def test_terrains_that_do_not_fit_together_are_refused():
     with pytest.raises(ValueError, match="another structure"):
         split_shared([PAPER, baseline_controller()])
