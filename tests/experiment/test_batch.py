@@ -106,6 +106,11 @@ def test_terrains_that_do_not_fit_together_are_refused():
         sweep([PAPER, ICY], [controller], [0], 1, steps=5)
     with pytest.raises(ValueError, match="chunk"):
         sweep([PAPER], [controller], [0], 1, steps=5, chunk=0)
+    from terralearn.experiment.batch import campaign
+
+    terrain = {"slope_deg": 30.0, "mu_s": 5.0, "mu_w": 1.0}
+    with pytest.raises(ValueError, match="settings vary the learner"):
+        campaign([terrain], "baseline", [0], 1, settings=[{"conflict_ratio": 0.1}])
 
 
 def test_the_masked_settle_time_is_the_host_one():
