@@ -179,6 +179,13 @@ class LearnerConfig(eqx.Module):
         deviations out is added with the weight ``k / |z|`` instead of 1 (``docs/learner.md``
         section 4): on one sweep run a single step, linearised at a GA best 10% low, moved an
         identifiable ``mu_w`` 9% off the truth (``docs/sweep.md``).
+    innovation_move_bound : with ``range_test``: the largest move ``b`` of the located
+        estimate that one step may make, in the located estimate's standard deviations before
+        the step (0, the default: no bound; an option, measured in ``docs/learner.md``
+        section 4). Huber's weight bounds a step's residual, not its move: a step far more
+        informative than the evidence so far still moves the estimate by about ``|z|`` of
+        its standard deviations. With ``b > 0`` the step's weights are scaled so that its
+        move is at most ``b``.
     evidence_weight : weight of the accumulated evidence (its Gauss-Newton quadratic)
         beside the window errors in the window fitness.
     generations_per_step : GA generations per control period (1, the paper's); further
@@ -242,6 +249,7 @@ class LearnerConfig(eqx.Module):
     range_factor: float = 2.0
     range_margin: float = 1.0
     innovation_gate: float = 3.0
+    innovation_move_bound: float = 0.0
     gain_smoothing_time: float = 0.0
 
     def traced(self) -> LearnerConfig:
@@ -524,6 +532,10 @@ class Learner(eqx.Module):
             raise ValueError(
                 f"interval_floor: {config.interval_floor}; must be in [0, identifiable_rel_width)"
             )
+        if not float(config.innovation_move_bound) >= 0.0:
+            raise ValueError(
+                f"innovation_move_bound: {config.innovation_move_bound}; must be >= 0 (0: off)"
+            )
         if not float(config.innovation_gate) > 0.0:
             raise ValueError(f"innovation_gate: {config.innovation_gate}; must be > 0 (inf: off)")
         if config.fallback_rule not in ("threshold", "compare"):
@@ -733,7 +745,17 @@ class Learner(eqx.Module):
         S = 1.0 + sum(J[:, d] * P[d, f] * J[:, f] for d in range(D) for f in range(D))
         z = jnp.abs(e) / jnp.sqrt(S)
         weight = jnp.where(z > k, k / jnp.maximum(z, 1e-30), 1.0)
-        return jnp.sqrt(weight)
+        # the move bound (an option): the step's weights scaled by lambda = min(1, b / m0),
+        # m0 = sqrt(g^T P g) with g = sum_c w_c J_c e_c, the move the weighted step would
+        # make against the old evidence alone, in the located estimate's standard deviations;
+        # the move with the step's own information added is at most lambda m0 <= b
+        bound = self.config.innovation_move_bound
+        g = [sum(weight[c] * J[c, d] * e[c] for c in range(J.shape[0])) for d in range(D)]
+        m0 = jnp.sqrt(
+            jnp.maximum(sum(g[d] * P[d, f] * g[f] for d in range(D) for f in range(D)), 0.0)
+        )
+        scale = jnp.where((bound > 0) & (m0 > bound), bound / jnp.maximum(m0, 1e-30), 1.0)
+        return jnp.sqrt(weight * scale)
 
     def estimates(self, state: LearnerState) -> Estimates:
         """Coefficient estimates from the accumulated one-step prediction errors

@@ -570,3 +570,50 @@ def test_the_innovation_gate_bounds_what_one_step_can_move(icy_run):
     )
     with pytest.raises(ValueError, match="innovation_gate"):
         Learner.for_scenario(scenario, LearnerConfig(innovation_gate=0.0))
+
+
+def test_the_move_bound_bounds_the_located_estimates_move(icy_run):
+    # the option: one step moves the located estimate by at most b of its standard
+    # deviations (in the metric of the located precision A before the step)
+    scenario, learner, result = icy_run
+    state = result.controller_state
+    A, b = learner._system(state.located_information, state.located_gradient)
+    A = np.asarray(A, np.float64)
+    P = np.linalg.inv(A)
+    theta = P @ np.asarray(b, np.float64)
+    center = theta * np.array([1.05, 0.9])
+    J = np.array([[0.0, 40.0], [3.0, -25.0], [0.0, 0.0]])
+    S = 1.0 + np.einsum("cd,de,ce->c", J, P, J)
+    agree = -J @ (theta - center)
+
+    def move(learner, r):
+        root = np.asarray(
+            learner._innovation_weight(
+                state, jnp.asarray(J, jnp.float32), jnp.asarray(r, jnp.float32), center
+            ),
+            np.float64,
+        )
+        w = root**2
+        e = r + J @ (theta - center)
+        step = -np.linalg.solve(A + (J.T * w) @ J, J.T @ (w * e))
+        # and the move the same weighted step would make against the old evidence alone
+        alone = P @ (J.T @ (w * e))
+        return np.sqrt(step @ A @ step), w, np.sqrt(alone @ A @ alone)
+
+    def bounded(b):
+        config = dataclasses.replace(learner.config, innovation_move_bound=b)
+        return eqx.tree_at(lambda l: l.config, learner, config)
+
+    for z in (0.5, 2.0, 10.0, 1e3):
+        r = agree + z * learner.config.innovation_gate * np.sqrt(S) * np.array([1.0, -1.0, 1.0])
+        free, huber, alone = move(learner, r)
+        for b in (0.5, 2.0):
+            moved, w, _ = move(bounded(b), r)
+            assert moved <= b * (1 + 1e-3), (z, b, moved)
+            # Huber's weights, scaled by min(1, b / m0), m0 the move of the Huber-weighted
+            # step against the old evidence alone (never less than its move: the bound holds)
+            assert free <= alone * (1 + 1e-6)
+            np.testing.assert_allclose(w, huber * min(1.0, b / alone), rtol=2e-3)
+    assert free > 2.0  # the steps far out move the estimate by more than either bound
+    with pytest.raises(ValueError, match="innovation_move_bound"):
+        Learner.for_scenario(scenario, LearnerConfig(innovation_move_bound=-1.0))
