@@ -181,11 +181,11 @@ class LearnerConfig(eqx.Module):
         identifiable ``mu_w`` 9% off the truth (``docs/sweep.md``).
     innovation_move_bound : with ``range_test``: the largest move ``b`` of the located
         estimate that one step may make, in the located estimate's standard deviations before
-        the step (0, the default: no bound; an option, measured in ``docs/learner.md``
-        section 4). Huber's weight bounds a step's residual, not its move: a step far more
-        informative than the evidence so far still moves the estimate by about ``|z|`` of
-        its standard deviations. With ``b > 0`` the step's weights are scaled so that its
-        move is at most ``b``.
+        the step (3; 0 disables). Huber's weight bounds a step's residual, not its move: a
+        step far more informative than the evidence so far still moves the estimate by about
+        ``|z|`` of its standard deviations, and on a sweep run a few such steps left an
+        identifiable ``mu_w`` 6% off the truth. The step's weights are scaled so that its move
+        is at most ``b`` (``docs/learner.md`` section 4).
     evidence_weight : weight of the accumulated evidence (its Gauss-Newton quadratic)
         beside the window errors in the window fitness.
     generations_per_step : GA generations per control period (1, the paper's); further
@@ -249,7 +249,7 @@ class LearnerConfig(eqx.Module):
     range_factor: float = 2.0
     range_margin: float = 1.0
     innovation_gate: float = 3.0
-    innovation_move_bound: float = 0.0
+    innovation_move_bound: float = 3.0
     gain_smoothing_time: float = 0.0
 
     def traced(self) -> LearnerConfig:
@@ -745,7 +745,7 @@ class Learner(eqx.Module):
         S = 1.0 + sum(J[:, d] * P[d, f] * J[:, f] for d in range(D) for f in range(D))
         z = jnp.abs(e) / jnp.sqrt(S)
         weight = jnp.where(z > k, k / jnp.maximum(z, 1e-30), 1.0)
-        # the move bound (an option): the step's weights scaled by lambda = min(1, b / m0),
+        # the move bound: the step's weights scaled by lambda = min(1, b / m0),
         # m0 = sqrt(g^T P g) with g = sum_c w_c J_c e_c, the move the weighted step would
         # make against the old evidence alone, in the located estimate's standard deviations;
         # the move with the step's own information added is at most lambda m0 <= b

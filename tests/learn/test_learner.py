@@ -542,6 +542,10 @@ def test_the_innovation_gate_bounds_what_one_step_can_move(icy_run):
     # e its residual predicted at the located estimate and S = 1 + J P J^T
     scenario, learner, result = icy_run
     state = result.controller_state
+    # Huber's weight alone: without the move bound (the next test)
+    learner = eqx.tree_at(
+        lambda l: l.config, learner, dataclasses.replace(learner.config, innovation_move_bound=0.0)
+    )
     k = learner.config.innovation_gate
     A, b = learner._system(state.located_information, state.located_gradient)
     P = np.linalg.inv(np.asarray(A, np.float64))
@@ -606,7 +610,7 @@ def test_the_move_bound_bounds_the_located_estimates_move(icy_run):
 
     for z in (0.5, 2.0, 10.0, 1e3):
         r = agree + z * learner.config.innovation_gate * np.sqrt(S) * np.array([1.0, -1.0, 1.0])
-        free, huber, alone = move(learner, r)
+        free, huber, alone = move(bounded(0.0), r)  # Huber's weights alone
         for b in (0.5, 2.0):
             moved, w, _ = move(bounded(b), r)
             assert moved <= b * (1 + 1e-3), (z, b, moved)
