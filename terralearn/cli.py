@@ -12,6 +12,8 @@ import os
 import sys
 
 CONTROLLERS = ("baseline", "ga", "nn")
+#: the learner's dynamics model structures (``--model``; terralearn/learn/models.py)
+MODELS = ("appendix", "viscous-coulomb")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -63,6 +65,22 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--slope", type=_finite, help="slope [deg], in [0, 60)")
     run.add_argument("--mu-s", type=_finite, help="lateral friction mu_s (>= 0)")
     run.add_argument("--mu-w", type=_finite, help="longitudinal friction mu_w (>= 0)")
+    run.add_argument(
+        "--c-s",
+        type=_finite,
+        help="lateral viscous coefficient c_s [N s/m] (>= 0; default: tied to mu_s, Eq. 21)",
+    )
+    run.add_argument(
+        "--c-w",
+        type=_finite,
+        help="longitudinal viscous coefficient c_w [N s/m] (>= 0; default: tied to mu_w)",
+    )
+    run.add_argument(
+        "--model",
+        default="appendix",
+        help="--controller ga: the dynamics model it learns: appendix (mu_s, mu_w; Eq. 21, the"
+        " paper's) or viscous-coulomb (mu_s, mu_w, c_s, c_w: the two parts apart)",
+    )
     run.add_argument("--json", action="store_true", help="print one JSON object")
     run.add_argument(
         "--known-friction",
@@ -81,6 +99,17 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--slope", type=_finite_list, help="slopes [deg], a,b,... (default 30)")
     sw.add_argument("--mu-s", type=_finite_list, help="mu_s values, a,b,... (default 5)")
     sw.add_argument("--mu-w", type=_finite_list, help="mu_w values, a,b,... (default 1)")
+    sw.add_argument(
+        "--c-s", type=_finite_list, help="viscous c_s values [N s/m], a,b,... (default: tied)"
+    )
+    sw.add_argument(
+        "--c-w", type=_finite_list, help="viscous c_w values [N s/m], a,b,... (default: tied)"
+    )
+    sw.add_argument(
+        "--model",
+        default="appendix",
+        help="--controller ga: the learner's dynamics model, appendix or viscous-coulomb",
+    )
     sw.add_argument(
         "--learner",
         default="default",
@@ -130,13 +159,20 @@ def _validate_run(args) -> None:
         raise UsageError(f"argument --laps: must be >= 1, got {args.laps}")
     if args.slope is not None and not 0.0 <= args.slope < 60.0:
         raise UsageError(f"argument --slope: must be in [0, 60) degrees, got {args.slope}")
-    for flag, value in (("--mu-s", args.mu_s), ("--mu-w", args.mu_w)):
+    coefficients = (
+        ("--mu-s", args.mu_s),
+        ("--mu-w", args.mu_w),
+        ("--c-s", args.c_s),
+        ("--c-w", args.c_w),
+    )
+    for flag, value in coefficients:
         if value is not None and value < 0.0:
             raise UsageError(f"argument {flag}: must be >= 0, got {value}")
+    _validate_model(args)
     if args.known_friction and args.controller != "ga":
         raise UsageError("argument --known-friction: only with --controller ga")
-    if args.known_friction and 0.0 in (args.mu_s, args.mu_w):
-        raise UsageError("argument --known-friction: needs mu_s, mu_w > 0 (a pinned range)")
+    if args.known_friction and 0.0 in (args.mu_s, args.mu_w, args.c_s, args.c_w):
+        raise UsageError("argument --known-friction: needs every coefficient > 0 (a pinned range)")
     if args.controller != "nn":
         for flag, value in (("--network", args.network), ("--save-network", args.save_network)):
             if value is not None:
@@ -149,6 +185,15 @@ def _validate_run(args) -> None:
         folder = os.path.dirname(os.path.abspath(args.save_network))
         if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
             raise UsageError(f"argument --save-network: cannot write to {folder!r}")
+
+
+def _validate_model(args) -> None:
+    if args.model not in MODELS:
+        raise UsageError(
+            f"argument --model: unknown model {args.model!r} (choose from {', '.join(MODELS)})"
+        )
+    if args.model != "appendix" and args.controller != "ga":
+        raise UsageError("argument --model: only with --controller ga (the learner's model)")
 
 
 def _enable_compilation_cache() -> None:
@@ -171,6 +216,9 @@ def _scenario(args):
         changes["mu_s"] = args.mu_s
     if args.mu_w is not None:
         changes["mu_w"] = args.mu_w
+    for name in ("c_s", "c_w"):
+        if getattr(args, name, None) is not None:
+            changes[name] = getattr(args, name)
     return Scenario.paper().replace(**changes)
 
 
@@ -184,13 +232,9 @@ def _run(args) -> dict:
     if args.controller == "ga":
         from .experiment.learner_run import run_learner
 
-        model = None
-        if args.known_friction:
-            from .learn import FrictionModel
-
-            model = FrictionModel.pinned(float(scenario.terrain.mu_s), float(scenario.terrain.mu_w))
-        out = run_learner(scenario, args.seed, args.laps, model=model)
+        out = run_learner(scenario, args.seed, args.laps, model=_model(args, scenario))
         out["known_friction"] = bool(args.known_friction)
+        out["model"] = args.model
         for key in ("learner", "result", "step_times_s"):
             out.pop(key)
         out.update(terrain_keys)
@@ -203,6 +247,24 @@ def _run(args) -> dict:
         return out
     result, wall = run_baseline(scenario, args.seed, args.laps)
     return {**summary("baseline", args.seed, args.laps, result.metrics, wall), **terrain_keys}
+
+
+def _model(args, scenario):
+    """The learner's model structure of ``--model``, pinned to the truth with
+    ``--known-friction``."""
+    from .learn import FrictionModel, ViscousCoulombModel
+
+    model = FrictionModel if args.model == "appendix" else ViscousCoulombModel
+    if not getattr(args, "known_friction", False):
+        return model()
+    terrain = scenario.terrain
+    for c, mu in (("c_s", "mu_s"), ("c_w", "mu_w")):
+        if args.model == "appendix" and float(terrain.value(c)) != float(terrain.value(mu)):
+            raise UsageError(
+                f"argument --{c.replace('_', '-')}: the appendix model ties {c} to {mu}; with"
+                " --known-friction use --model viscous-coulomb"
+            )
+    return model.pinned(*(float(terrain.value(name)) for name in model().names))
 
 
 def _run_network(args, scenario) -> dict:
@@ -225,11 +287,22 @@ def _run_network(args, scenario) -> dict:
 
 
 def _terrain_keys(scenario) -> dict:
+    """The terrain as JSON keys: slope, the Coulomb and the viscous coefficients in force
+    (``c_s``, ``c_w`` equal to ``mu_s``, ``mu_w`` where tied, Eq. 21)."""
+    terrain = scenario.terrain
     return {
-        "slope_deg": math.degrees(float(scenario.terrain.slope)),
-        "mu_s": float(scenario.terrain.mu_s),
-        "mu_w": float(scenario.terrain.mu_w),
+        "slope_deg": math.degrees(float(terrain.slope)),
+        **{name: float(terrain.value(name)) for name in terrain.COEFFICIENTS},
     }
+
+
+def _terrain_text(out: dict) -> str:
+    """``slope=.. deg mu_s=.. mu_w=..``, with the viscous coefficients where not tied."""
+    text = f"slope={out['slope_deg']:.1f} deg mu_s={out['mu_s']:g} mu_w={out['mu_w']:g}"
+    for c, mu in (("c_s", "mu_s"), ("c_w", "mu_w")):
+        if out[c] != out[mu]:
+            text += f" {c}={out[c]:g}"
+    return text
 
 
 def _print_table(out: dict) -> None:
@@ -243,10 +316,7 @@ def _print_table(out: dict) -> None:
             ("training wall time [s]", f"{out['train_wall_s']:.1f}"),
             ("online step [ms] p50 / p99", f"{out['step_ms_p50']:.3f} / {out['step_ms_p99']:.3f}"),
         ]
-    print(
-        f"terralearn run: controller={out['controller']} seed={out['seed']} "
-        f"slope={out['slope_deg']:.1f} deg mu_s={out['mu_s']:g} mu_w={out['mu_w']:g}"
-    )
+    print(f"terralearn run: controller={out['controller']} seed={out['seed']} {_terrain_text(out)}")
     rows = [
         ("laps completed", f"{out['laps']} / {out['laps_target']}"),
         ("simulated time T_f [s]", f"{out['sim_time_s']:.1f}"),
@@ -263,8 +333,8 @@ def _print_table(out: dict) -> None:
 
 def _print_learner(out: dict) -> None:
     print(
-        f"terralearn run: controller=ga seed={out['seed']} slope={out['slope_deg']:.1f} deg "
-        f"mu_s={out['mu_s']:g} mu_w={out['mu_w']:g}"
+        f"terralearn run: controller=ga seed={out['seed']} {_terrain_text(out)}"
+        f" model={out['model']}"
         + (" (friction given to the learner: --known-friction)" if out["known_friction"] else "")
     )
     rows = [
@@ -337,10 +407,12 @@ def _validate_sweep(args) -> None:
     bad = [v for v in args.slope or () if not 0.0 <= v < 60.0]
     if bad:
         raise UsageError(f"argument --slope: must be in [0, 60) degrees, got {bad[0]}")
-    for flag, values in (("--mu-s", args.mu_s), ("--mu-w", args.mu_w)):
+    lists = (("--mu-s", args.mu_s), ("--mu-w", args.mu_w), ("--c-s", args.c_s), ("--c-w", args.c_w))
+    for flag, values in lists:
         bad = [v for v in values or () if v < 0.0]
         if bad:
             raise UsageError(f"argument {flag}: must be >= 0, got {bad[0]}")
+    _validate_model(args)
     if args.out is not None:
         if not args.out.endswith(".parquet"):
             raise UsageError(f"argument --out: must end in .parquet, got {args.out!r}")
@@ -386,6 +458,10 @@ def _sweep(args) -> int:
         args.slope or [round(math.degrees(float(terrain.slope)), 4)],
         args.mu_s or [round(float(terrain.mu_s), 6)],
         args.mu_w or [round(float(terrain.mu_w), 6)],
+        *(
+            getattr(args, name) or (None if c is None else [round(float(c), 6)])
+            for name, c in (("c_s", terrain.c_s), ("c_w", terrain.c_w))
+        ),
     )
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     rows, walls = campaign(
@@ -397,6 +473,7 @@ def _sweep(args) -> int:
         scenario=config.scenario,
         baseline=config.baseline,
         settings=settings,
+        model=_model(args, config.scenario) if args.controller == "ga" else None,
         chunk=args.chunk,
     )
     if args.out is not None:
@@ -414,6 +491,8 @@ def _sweep(args) -> int:
         "controller": args.controller,
         "config": args.config,
         "learner": args.learner,
+        "model": args.model,
+        "coefficients": list(_model(args, config.scenario).names),
         "terrains": len(terrains),
         "settings": settings or [{}],
         "seeds": seeds,
@@ -446,17 +525,23 @@ def _print_sweep(info, terrains, rows, out) -> None:
         + f"{len(info['seeds'])} seed(s) x {info['laps']} lap(s), {info['devices']} device(s), "
         f"chunks of {info['chunk']}; after compilation: {walls}"
     )
+    from .experiment.batch import terrain_value
+
     ga = info["controller"] == "ga"
     varied = list(info["settings"][0])
-    header = ["slope", "mu_s", "mu_w", *varied, "laps (min)", "J_tot baseline, median"]
+    # the terrain's columns: slope, mu_s, mu_w and the viscous ones where the grid sets them
+    shown = ["mu_s", "mu_w", *(c for c in ("c_s", "c_w") if c in terrains[0])]
+    names = info["coefficients"]
+    listed = ", ".join(names)
+    header = ["slope", *shown, *varied, "laps (min)", "J_tot baseline, median"]
     if ga:
         header += [
             "J ratio, median (max)",
             "T_c control [s], median",
             "in control by 150 s",
-            "mu_s, mu_w: within 5% of the truth at the end",
-            "mu_s, mu_w: truth in the final 95% interval",
-            "mu_s, mu_w: identifiable at the end",
+            f"{listed}: within 5% of the truth at the end",
+            f"{listed}: truth in the final 95% interval",
+            f"{listed}: identifiable at the end",
         ]
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
@@ -466,29 +551,27 @@ def _print_sweep(info, terrains, rows, out) -> None:
         mine = [r for r in rows if r["terrain"] == t and r.get("setting", 0) == k]
         laps = min(r["laps"] for r in mine)
         base = np.median([r.get("J_tot_baseline", r["J_tot"]) for r in mine])
-        cells = [f"{terrain['slope_deg']:g}", f"{terrain['mu_s']:g}", f"{terrain['mu_w']:g}"]
+        cells = [f"{terrain['slope_deg']:g}", *(f"{terrain[n]:g}" for n in shown)]
         cells += [f"{setting[key]:g}" for key in varied]
         cells += [f"{laps}", f"{base:.2f}"]
         if ga:
             ratio = np.array([r["J_ratio"] for r in mine])
             t_c = np.nan_to_num(np.array([r["T_c_control"] for r in mine]), nan=np.inf)
             median_tc = np.median(t_c)
+            truth = {n: terrain_value(terrain, n) for n in names}
             cover = [
-                np.mean([r[f"{n}_low"] <= terrain[n] <= r[f"{n}_high"] for r in mine])
-                for n in ("mu_s", "mu_w")
+                np.mean([r[f"{n}_low"] <= truth[n] <= r[f"{n}_high"] for r in mine]) for n in names
             ]
-            ident = [np.mean([r[f"{n}_identifiable"] for r in mine]) for n in ("mu_s", "mu_w")]
+            ident = [np.mean([r[f"{n}_identifiable"] for r in mine]) for n in names]
             near = [
-                np.mean([abs(r[f"{n}_hat"] - terrain[n]) <= 0.05 * terrain[n] for r in mine])
-                for n in ("mu_s", "mu_w")
+                np.mean([abs(r[f"{n}_hat"] - truth[n]) <= 0.05 * truth[n] for r in mine])
+                for n in names
             ]
             cells += [
                 f"{np.median(ratio):.2f} ({np.max(ratio):.2f})",
                 "never" if np.isinf(median_tc) else f"{median_tc:.1f}",
                 f"{np.mean(t_c <= 150.0):.0%}",
-                f"{near[0]:.0%}, {near[1]:.0%}",
-                f"{cover[0]:.0%}, {cover[1]:.0%}",
-                f"{ident[0]:.0%}, {ident[1]:.0%}",
+                *(", ".join(f"{v:.0%}" for v in column) for column in (near, cover, ident)),
             ]
         print("| " + " | ".join(cells) + " |")
     if out is not None:

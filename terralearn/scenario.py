@@ -11,6 +11,7 @@ one compilation serves every value (``terralearn run`` passes the terrain's valu
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import equinox as eqx
@@ -68,25 +69,33 @@ class Scenario(eqx.Module):
         return Physics(vehicle=self.vehicle, terrain=self.terrain, gravity=self.gravity)
 
     def traced_terrain(self) -> Scenario:
-        """A copy with the base terrain's values (``slope``, ``mu_s``, ``mu_w``) as float32
-        arrays. Under :func:`equinox.filter_jit` a Python float is a constant of the compiled
-        program, so every new terrain compiles the closed loop again (a learner's: about
-        half a minute on two cores); as arrays they are traced, and a run on another terrain
-        is the same program (loaded from the persistent compilation cache)."""
+        """A copy with the base terrain's values (``slope``, ``mu_s``, ``mu_w``, and ``c_s``,
+        ``c_w`` where set) as float32 arrays. Under :func:`equinox.filter_jit` a Python
+        float is a constant of the compiled program, so every new terrain compiles the
+        closed loop again (a learner's: about half a minute on two cores); as arrays they
+        are traced, and a run on another terrain is the same program (loaded from the
+        persistent compilation cache)."""
         terrain = self.terrain
+        viscous = {  # set ones only: None (tied to mu) stays None, not traced
+            n: jnp.float32(getattr(terrain, n))
+            for n in ("c_s", "c_w")
+            if getattr(terrain, n) is not None
+        }
         return self.replace(
             slope=jnp.float32(terrain.slope),
             mu_s=jnp.float32(terrain.mu_s),
             mu_w=jnp.float32(terrain.mu_w),
+            **viscous,
         )
 
     def replace(self, **changes) -> Scenario:
         """A copy with top-level fields or the shortcuts ``slope`` [rad], ``mu_s``,
-        ``mu_w`` (base terrain) replaced."""
-        terrain = self.terrain
-        for name in ("slope", "mu_s", "mu_w"):
-            if name in changes:
-                terrain = eqx.tree_at(lambda t, n=name: getattr(t, n), terrain, changes.pop(name))
+        ``mu_w``, ``c_s``, ``c_w`` (base terrain; a viscous ``c`` of ``None``: tied to its
+        ``mu``) replaced."""
+        shortcuts = {
+            n: changes.pop(n) for n in ("slope", "mu_s", "mu_w", "c_s", "c_w") if n in changes
+        }
+        terrain = dataclasses.replace(self.terrain, **shortcuts) if shortcuts else self.terrain
         out = eqx.tree_at(lambda s: s.terrain, self, terrain)
         for name, value in changes.items():
             out = eqx.tree_at(lambda s, n=name: getattr(s, n), out, value)

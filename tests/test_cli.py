@@ -29,6 +29,12 @@ def _run(*args):
         (["--controller", "nn", "--network", "pyproject.toml"], "--network"),
         (["--controller", "baseline", "--known-friction"], "--known-friction"),
         (["--controller", "ga", "--known-friction", "--mu-w", "0"], "--known-friction"),
+        (["--c-s", "-1"], "--c-s"),
+        (["--c-w", "mud"], "--c-w"),
+        (["--controller", "ga", "--model", "polynomial"], "--model"),
+        (["--controller", "baseline", "--model", "viscous-coulomb"], "--model"),
+        # the paper's structure cannot be pinned to a terrain whose two parts differ
+        (["--controller", "ga", "--known-friction", "--c-w", "3"], "--c-w"),
     ],
 )
 def test_bad_input_is_one_line_exit_2(args, name):
@@ -159,6 +165,10 @@ def test_nn_trains_saves_and_reloads_the_same_network(tmp_path):
         (["--vary", "line_ratio=0.8", "--vary", "line_ratio=0.9"], "--vary"),
         (["--vary", "window=4,6"], "--vary"),
         (["--vary", "conflict_ratio=0.2,1.5"], "--vary"),
+        (["--c-w", "1,-3"], "--c-w"),
+        (["--c-s", "mud"], "--c-s"),
+        (["--model", "polynomial"], "--model"),
+        (["--controller", "baseline", "--model", "viscous-coulomb"], "--model"),
     ],
 )
 def test_bad_sweep_input_is_one_line_exit_2(args, name):
@@ -242,3 +252,41 @@ def test_sweep_of_the_learner_reports_it_beside_the_baseline():
         # the wheels slip on the paper slope: mu_w is learned within 5% in one lap
         assert run["mu_w_identifiable"] and run["mu_w_hat"] == pytest.approx(run["mu_w"], rel=0.05)
         assert len(run["K"]) == 6 and run["laps"] == 1
+
+
+def test_sweep_of_the_separated_friction_model(capsys):
+    # the learner with the viscous and the Coulomb parts apart (docs/learner.md section
+    # 14), on a terrain where they are tied (c_w = mu_w = 1, given explicitly: the same
+    # physics bit for bit) and one where they are not (c_w = 3), one lap of four seeds
+    from terralearn import cli
+    from terralearn.experiment.batch import terrain_grid, terrain_value
+
+    args = ["sweep", "--controller", "ga", "--model", "viscous-coulomb", "--c-w", "1,3"]
+    assert cli.main([*args, "--seeds", "4", "--laps", "1", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["model"] == "viscous-coulomb"
+    assert out["coefficients"] == ["mu_s", "mu_w", "c_s", "c_w"]
+    assert sorted((r["c_w"], r["seed"]) for r in out["runs"]) == [
+        (c, k) for c in (1.0, 3.0) for k in range(4)
+    ]
+    held = []
+    for run in out["runs"]:
+        for name in out["coefficients"]:
+            truth = terrain_value(run, name)
+            inside = run[f"{name}_low"] <= truth <= run[f"{name}_high"]
+            held.append(inside)
+            assert run[f"{name}_low"] <= run[f"{name}_hat"] <= run[f"{name}_high"]
+            # no false confidence: what is reported identifiable holds the truth (the
+            # paper's tied structure on the c_w = 3 terrain reports mu_w identifiable at
+            # 1.08 +- 0.5%, docs/learner.md section 14)
+            assert inside or not run[f"{name}_identifiable"], (name, run["c_w"], run["seed"])
+        if run["c_w"] == 1.0:  # the wheels slip often: mu_w within 5% in one lap
+            assert run["mu_w_hat"] == pytest.approx(1.0, rel=0.05)
+    assert sum(held) >= 0.9 * len(held)  # calibrated 95% intervals (issue 3: >= 90%)
+    # the table names every coefficient and shows the viscous column the grid sets
+    terrains = terrain_grid([30.0], [5.0], [1.0], c_w=[1.0, 3.0])
+    cli._print_sweep(out, terrains, out["runs"], None)
+    table = capsys.readouterr().out
+    assert "| slope | mu_s | mu_w | c_w |" in table
+    assert "mu_s, mu_w, c_s, c_w: truth in the final 95% interval" in table
+    assert table.count("| 30 | 5 | 1 | 3 |") == 1

@@ -86,11 +86,11 @@ class ContactInfo(eqx.Module):
 
 
 class _Friction(NamedTuple):
-    """The friction problem's matrices for one set of viscous coefficients, in body
-    coordinates: ``H^-1`` with ``H = M + h J^T diag(mu) J``, ``G_i = h H^-1 J_i^T``, the
-    Delassus matrix ``W = J G^T`` with its rows divided by their diagonal entries
-    (``coupling``, for :func:`.friction.scaled_gauss_seidel`), those reciprocals, and the
-    rim-speed term ``h J^T diag(mu) v_rim`` of the right-hand side."""
+    """The friction problem's matrices for one set of viscous coefficients ``c`` (Eq. 21's
+    ``mu`` where tied), in body coordinates: ``H^-1`` with ``H = M + h J^T diag(c) J``,
+    ``G_i = h H^-1 J_i^T``, the Delassus matrix ``W = J G^T`` with its rows divided by
+    their diagonal entries (``coupling``, for :func:`.friction.scaled_gauss_seidel`), those
+    reciprocals, and the rim-speed term ``h J^T diag(c) v_rim`` of the right-hand side."""
 
     H_inv: list
     G: list
@@ -162,22 +162,29 @@ class MoreauStepper(eqx.Module):
         m, inertia = vehicle.mass, vehicle.inertia
 
         def friction_at(terrain):
+            # Coulomb coefficients bound the set-valued part, viscous ones form H (the same
+            # where tied, the Appendix's Eq. 21)
             mu = [terrain.mu_w, terrain.mu_s, terrain.mu_w, terrain.mu_s]
-            return mu, _friction(vehicle, rows, v_rim, mu, h)
+            if hasattr(terrain, "viscous"):  # a TerrainSample
+                c_s, c_w = terrain.viscous()
+            else:  # a user's sample with the Coulomb coefficients only
+                c_s, c_w = terrain.mu_s, terrain.mu_w
+            c = [c_w, c_s, c_w, c_s]
+            return mu, c, _friction(vehicle, rows, v_rim, c, h)
 
         uniform = bool(getattr(physics.terrain, "is_uniform", False))
         if uniform:
             terrain0 = physics.terrain.sample(state[:2], time)
-            mu0, friction0 = friction_at(terrain0)
+            mu0, c0, friction0 = friction_at(terrain0)
 
         def substep(s6, sigma, heading, index):
             x, y, vx, vy, psi, omega = s6
             c, s = heading
             if uniform:
-                terrain, mu, fr = terrain0, mu0, friction0
+                terrain, mu, visc, fr = terrain0, mu0, c0, friction0
             else:
                 terrain = physics.terrain.sample(jnp.stack([x, y]), time + index * h)
-                mu, fr = friction_at(terrain)
+                mu, visc, fr = friction_at(terrain)
             loads = normal_loads(vehicle, terrain, physics.gravity, psi, sin_psi=s)
             normal = [loads[0], loads[0], loads[1], loads[1]]
             bound = [mu[i] * normal[i] for i in range(4)]
@@ -193,7 +200,7 @@ class MoreauStepper(eqx.Module):
             u = [u_v[p] + sum(sigma[i] * fr.G[i][p] for i in range(4)) for p in range(3)]
             slip = [_dot(rows[i], u) - v_rim[i] for i in range(4)]
             slipping = [jnp.abs(sigma[i]) >= bound[i] for i in range(4)]
-            force = [-mu[i] * slip[i] + sigma[i] for i in range(4)]
+            force = [-visc[i] * slip[i] + sigma[i] for i in range(4)]
             vx, vy = c * u[0] - s * u[1], s * u[0] + c * u[1]
             new_state = (x + h * vx, y + h * vy, vx, vy, psi + h * u[2], u[2])
             # rotate (cos psi, sin psi) by h omega: 4th-order Taylor, no trig in the loop

@@ -37,19 +37,33 @@ class TerrainSample(eqx.Module):
     mu_s : lateral friction coefficient ``mu_s`` of Eq. 28/30 (Coulomb part [-],
         viscous part [N s/m]).
     mu_w : longitudinal (wheel-direction) friction coefficient ``mu_w`` of Eq. 24/26.
+    c_s, c_w : viscous coefficients [N s/m] of the lateral and longitudinal contacts where
+        they differ from the Coulomb ones (``F = -(c w + mu F_N sign w)``); ``None``: equal
+        to ``mu_s``, ``mu_w``, the Appendix's Eq. 21 (``docs/model.md`` section 2).
     """
 
     slope: Scalar
     mu_s: Scalar
     mu_w: Scalar
+    c_s: Scalar | None = None
+    c_w: Scalar | None = None
+
+    def viscous(self):
+        """``(c_s, c_w)``: the viscous coefficients in force, ``mu_s``, ``mu_w`` where tied."""
+        return (
+            self.mu_s if self.c_s is None else self.c_s,
+            self.mu_w if self.c_w is None else self.c_w,
+        )
 
 
 class Patches(eqx.Module):
     """Axis-aligned rectangular terrain patches that override the base terrain.
 
     Every array has a leading dimension ``P`` (the number of patches, possibly 0). A NaN
-    in ``slope``, ``mu_s`` or ``mu_w`` means "inherit the base value". A patch is active
-    for ``t_start <= time < t_end`` [s]. Where patches overlap, the last one wins.
+    in ``slope``, ``mu_s`` or ``mu_w`` means "inherit the base value"; a NaN in the viscous
+    ``c_s`` or ``c_w`` (or the column left out, ``None``) inherits the base's, and where the
+    base has none either the viscous coefficient is the Coulomb one in force there. A patch
+    is active for ``t_start <= time < t_end`` [s]. Where patches overlap, the last one wins.
     """
 
     center: Float[Array, "P 2"]  # [m], plane frame
@@ -59,6 +73,8 @@ class Patches(eqx.Module):
     slope: Float[Array, " P"]  # [rad] or NaN
     mu_s: Float[Array, " P"]
     mu_w: Float[Array, " P"]
+    c_s: Float[Array, " P"] | None = None
+    c_w: Float[Array, " P"] | None = None
 
     @classmethod
     def none(cls) -> Patches:
@@ -70,7 +86,7 @@ class Patches(eqx.Module):
     @classmethod
     def rectangles(cls, rows: list[dict]) -> Patches:
         """Build patches from dicts with keys ``center, half_size`` and optional
-        ``t_start, t_end, slope, mu_s, mu_w`` (missing friction/slope: inherit)."""
+        ``t_start, t_end, slope, mu_s, mu_w, c_s, c_w`` (missing friction/slope: inherit)."""
         if not rows:
             return cls.none()
         nan = float("nan")
@@ -86,6 +102,8 @@ class Patches(eqx.Module):
             slope=column("slope", nan),
             mu_s=column("mu_s", nan),
             mu_w=column("mu_w", nan),
+            c_s=column("c_s", nan),
+            c_w=column("c_w", nan),
         )
 
 
@@ -98,12 +116,28 @@ class Terrain(eqx.Module):
     mu_s : base lateral friction coefficient (paper: 5).
     mu_w : base longitudinal friction coefficient (paper: 1).
     patches : :class:`Patches` overriding the base values locally.
+    c_s, c_w : base viscous coefficients [N s/m] where they differ from the Coulomb
+        ``mu_s``, ``mu_w`` (``None``, the paper's: equal to them, Eq. 21's single ``mu``;
+        ``docs/model.md`` section 2).
     """
 
     slope: float | Scalar = math.radians(30.0)
     mu_s: float | Scalar = 5.0
     mu_w: float | Scalar = 1.0
     patches: Patches = eqx.field(default_factory=Patches.none)
+    c_s: float | Scalar | None = None
+    c_w: float | Scalar | None = None
+
+    #: the coefficients a model may learn, by name (``value``)
+    COEFFICIENTS = ("mu_s", "mu_w", "c_s", "c_w")
+
+    def value(self, name: str):
+        """The base value of coefficient ``name`` (one of :attr:`COEFFICIENTS`), a viscous
+        one tied to its Coulomb one where not set."""
+        if name not in self.COEFFICIENTS:
+            raise ValueError(f"coefficient: {name!r} is not one of {', '.join(self.COEFFICIENTS)}")
+        value = getattr(self, name)
+        return getattr(self, "mu_" + name[2:]) if value is None else value
 
     @property
     def is_uniform(self) -> bool:
@@ -117,10 +151,21 @@ class Terrain(eqx.Module):
         mu_s = jnp.asarray(self.mu_s, dtype=float)
         mu_w = jnp.asarray(self.mu_w, dtype=float)
         p = self.patches
+        if p.center.shape[0] == 0:  # uniform: the viscous coefficients as given (or tied)
+            c_s, c_w = (None if c is None else jnp.asarray(c, float) for c in (self.c_s, self.c_w))
+            return TerrainSample(slope=slope, mu_s=mu_s, mu_w=mu_w, c_s=c_s, c_w=c_w)
+        # NaN: tied to the Coulomb coefficient in force at the point
+        c_s, c_w = (jnp.asarray(jnp.nan if c is None else c, float) for c in (self.c_s, self.c_w))
         for i in range(p.center.shape[0]):  # static, usually 0-3 patches
             inside = jnp.all(jnp.abs(position - p.center[i]) <= p.half_size[i])
             active = inside & (time >= p.t_start[i]) & (time < p.t_end[i])
             slope = jnp.where(active & jnp.isfinite(p.slope[i]), p.slope[i], slope)
             mu_s = jnp.where(active & jnp.isfinite(p.mu_s[i]), p.mu_s[i], mu_s)
             mu_w = jnp.where(active & jnp.isfinite(p.mu_w[i]), p.mu_w[i], mu_w)
-        return TerrainSample(slope=slope, mu_s=mu_s, mu_w=mu_w)
+            if p.c_s is not None:
+                c_s = jnp.where(active & jnp.isfinite(p.c_s[i]), p.c_s[i], c_s)
+            if p.c_w is not None:
+                c_w = jnp.where(active & jnp.isfinite(p.c_w[i]), p.c_w[i], c_w)
+        c_s = jnp.where(jnp.isnan(c_s), mu_s, c_s)
+        c_w = jnp.where(jnp.isnan(c_w), mu_w, c_w)
+        return TerrainSample(slope=slope, mu_s=mu_s, mu_w=mu_w, c_s=c_s, c_w=c_w)

@@ -201,14 +201,31 @@ def sweep(
     return results, time.perf_counter() - start
 
 
-def terrain_grid(slopes_deg, mu_s, mu_w) -> list[dict]:
-    """Every combination of the slopes [deg] and friction coefficients, as dicts."""
-    return [
+def terrain_grid(slopes_deg, mu_s, mu_w, c_s=None, c_w=None) -> list[dict]:
+    """Every combination of the slopes [deg] and friction coefficients, as dicts. The
+    viscous ``c_s``, ``c_w`` [N s/m] (``docs/model.md`` section 2) join the grid where
+    given; left out (``None``) they are tied to ``mu_s``, ``mu_w`` on every terrain (the
+    terrains of one sweep share one structure: all set or all tied)."""
+    grid = [
         {"slope_deg": float(s), "mu_s": float(a), "mu_w": float(b)}
         for s in slopes_deg
         for a in mu_s
         for b in mu_w
     ]
+    for name, values in (("c_s", c_s), ("c_w", c_w)):
+        if values is not None:
+            grid = [{**t, name: float(v)} for t in grid for v in values]
+    return grid
+
+
+def terrain_value(terrain: dict, name: str) -> float:
+    """Coefficient ``name`` of a grid terrain, a viscous one tied to its Coulomb one where
+    the grid leaves it out (``Terrain.value``'s rule)."""
+    if name in terrain:
+        return terrain[name]
+    if name in ("c_s", "c_w"):
+        return terrain["mu_" + name[2:]]
+    raise KeyError(name)
 
 
 def campaign(
@@ -220,20 +237,23 @@ def campaign(
     scenario=None,
     baseline=None,
     settings: Sequence[dict] | None = None,
+    model=None,
     **options,
 ):
     """``terralearn sweep``: the paper scenario on each terrain (``slope_deg``, ``mu_s``,
-    ``mu_w``), driven by ``controller`` (``"baseline"``, or ``"ga"``: the learner, beside
-    the baseline on the same terrains and seeds), for every seed; ``config`` is the
-    learner's (a :class:`~terralearn.learn.LearnerConfig`; default ``LearnerConfig()``),
-    ``scenario`` the scenario whose terrain the grid replaces (default the paper's) and
+    ``mu_w``, and the viscous ``c_s``, ``c_w`` where given), driven by ``controller``
+    (``"baseline"``, or ``"ga"``: the learner, beside the baseline on the same terrains and
+    seeds), for every seed; ``config`` is the learner's (a
+    :class:`~terralearn.learn.LearnerConfig`; default ``LearnerConfig()``), ``scenario`` the
+    scenario whose terrain the grid replaces (default the paper's) and
     ``baseline`` the baseline's parameters (default ``BaselineParams()``).
     ``settings`` (``"ga"`` only) is a list of overrides of ``config``'s scalar settings
     (``{"conflict_ratio": 0.1}``; :func:`~terralearn.experiment.config.learner_grid` builds
     the combinations of a grid): the learner runs every terrain with each of them, as one
     compiled program (a setting that differs between runs is traced, one value per run),
     and each learner run's row names its setting (``setting``, its index, and the
-    overridden values).
+    overridden values). ``model`` is the learner's dynamics model structure (default
+    :class:`~terralearn.learn.FrictionModel`).
     Returns ``(rows, walls)``: one dict per run (terrain, seed, the metrics and, for the
     learner, its convergence times, final estimates and gains) and the wall time of each
     batch after compilation [s]. ``options`` go to :func:`sweep`."""
@@ -247,7 +267,12 @@ def campaign(
 
     base_scenario = Scenario.paper() if scenario is None else scenario
     scenarios = [
-        base_scenario.replace(slope=math.radians(t["slope_deg"]), mu_s=t["mu_s"], mu_w=t["mu_w"])
+        base_scenario.replace(
+            slope=math.radians(t["slope_deg"]),
+            mu_s=t["mu_s"],
+            mu_w=t["mu_w"],
+            **{name: t[name] for name in ("c_s", "c_w") if name in t},
+        )
         for t in terrains
     ]
     seeds = [int(s) for s in seeds]
@@ -264,7 +289,10 @@ def campaign(
         pairs = [(t, v) for t in range(len(scenarios)) for v in range(len(settings))]
         learners = [
             Learner.for_scenario(
-                scenarios[t], dataclasses.replace(config, **settings[v]), baseline=baseline
+                scenarios[t],
+                dataclasses.replace(config, **settings[v]),
+                model=model,
+                baseline=baseline,
             )
             for t, v in pairs
         ]

@@ -5,7 +5,8 @@ A configuration file has the tables ``[run]``, ``[scenario]`` (with sub-tables
 ``[scenario.stepper]``), ``[baseline]``, ``[learner]`` and ``[network]``; every key is
 a field of the corresponding object (``Vehicle``, ``SensorNoise``, ``KalmanFilter``,
 ``MoreauStepper``, ``BaselineParams``, ``LearnerConfig``, ``NetworkConfig``), plus the
-scenario shortcuts ``slope_deg``, ``mu_s``, ``mu_w``. Unknown keys, wrong types and
+scenario shortcuts ``slope_deg``, ``mu_s``, ``mu_w`` and the viscous ``c_s``, ``c_w``
+(left out: tied to ``mu_s``, ``mu_w``, Eq. 21). Unknown keys, wrong types and
 out-of-range values raise :class:`ConfigError` naming the key (``learner.window``).
 Example: ``docs/reproduce.md``.
 """
@@ -62,6 +63,11 @@ class ExperimentConfig:
                 "mu_s": float(self.scenario.terrain.mu_s),
                 "mu_w": float(self.scenario.terrain.mu_w),
                 **{
+                    name: float(getattr(self.scenario.terrain, name))
+                    for name in ("c_s", "c_w")
+                    if getattr(self.scenario.terrain, name) is not None
+                },
+                **{
                     name: _plain(getattr(self.scenario, name))
                     for name in _SCENARIO_SCALARS + tuple(_SCENARIO_TABLES)
                 },
@@ -106,6 +112,7 @@ _ABOVE_ONE = {"learner.range_factor"}
 _CHOICES = {
     "learner.fitness": ("window", "paper"),
     "learner.fallback_rule": ("threshold", "compare"),
+    "learner.evidence_center": ("auto", "best", "located"),
 }
 _SIGNED = {
     "run.train_seed",
@@ -199,7 +206,7 @@ def _scenario(table: dict) -> Scenario:
         raise ConfigError("scenario: must be a table")
     scenario = Scenario.paper()
     changes = {}
-    shortcuts = {"slope_deg": None, "mu_s": None, "mu_w": None}
+    shortcuts = {"slope_deg": None, "mu_s": None, "mu_w": None, "c_s": None, "c_w": None}
     known = set(shortcuts) | set(_SCENARIO_SCALARS) | set(_SCENARIO_TABLES)
     for key, value in table.items():
         full = f"scenario.{key}"
@@ -210,7 +217,7 @@ def _scenario(table: dict) -> Scenario:
             if value >= 60:
                 raise ConfigError(f"{full}: must be in [0, 60) degrees, got {value}")
             changes["slope"] = jnp.asarray(math.radians(value))
-        elif key in ("mu_s", "mu_w"):
+        elif key in ("mu_s", "mu_w", "c_s", "c_w"):
             changes[key] = jnp.asarray(_check_number(full, value, 0.0))
         elif key in _SCENARIO_SCALARS:
             changes[key] = _check_number(full, value, 0.0)

@@ -82,6 +82,17 @@ def run_learner(
     return out
 
 
+def true_coefficients(terrain, names):
+    """The terrain's true values of a model's coefficients, by the model's parameter names
+    (``Terrain.value``: ``mu_s``, ``mu_w``, ``c_s``, ``c_w``), or ``None`` where a name is
+    not one of the terrain's (a user's model structure: then convergence is measured
+    against the final estimates)."""
+    known = getattr(terrain, "COEFFICIENTS", ())
+    if not all(name in known for name in names):
+        return None
+    return [terrain.value(name) for name in names]
+
+
 def learner_summary(
     learner: Learner, scenario: Scenario, result, seed: int, laps: int, wall: float
 ) -> dict:
@@ -93,7 +104,9 @@ def learner_summary(
     est = info.estimates
     values = np.asarray(est.value[:n])
     identifiable = np.asarray(est.identifiable[n - 1])
-    truth = np.array([float(scenario.terrain.mu_s), float(scenario.terrain.mu_w)])
+    truth = true_coefficients(scenario.terrain, learner.model.names)
+    if truth is not None:
+        truth = np.array([float(v) for v in truth])
     t_dyn = dynamics_convergence_time(times, values, identifiable, truth)
     t_ctrl = control_convergence_time(
         times, np.asarray(trace.acted[:n]), np.asarray(trace.distance[:n])
@@ -149,16 +162,16 @@ def learner_result(scenario: Scenario, learner: Learner, result, band=0.05, tole
     :func:`~terralearn.experiment.batch.sweep`): the convergence times and metrics of
     :func:`learner_summary`, the final estimates and the acting gains, as arrays. The
     dynamics convergence is against the true coefficients where the model's parameter
-    names are the terrain's (the friction model's ``mu_s``, ``mu_w``), else against the
-    final estimates."""
+    names are the terrain's (:func:`true_coefficients`), else against the final
+    estimates."""
     trace = result.trace
     active = trace.active
     last = jnp.maximum(jnp.sum(active) - 1, 0)
     est = trace.controller.estimates
     identifiable = est.identifiable[last]
-    names = learner.model.names
-    if all(hasattr(scenario.terrain, name) for name in names):
-        reference = jnp.stack([jnp.asarray(getattr(scenario.terrain, n), float) for n in names])
+    truth = true_coefficients(scenario.terrain, learner.model.names)
+    if truth is not None:
+        reference = jnp.stack([jnp.asarray(v, float) for v in truth])
     else:
         reference = est.value[last]
     rel = jnp.abs(est.value - reference) / jnp.maximum(jnp.abs(reference), 1e-12)

@@ -3,7 +3,7 @@
 from . import neural
 from .fitness import control_fitness, inverse_model, window_dynamics_fitness
 from .learner import Estimates, Learner, LearnerConfig, LearnerInfo, LearnerState, OnlineLearner
-from .models import FrictionModel, ModelContext
+from .models import FrictionModel, ModelContext, ViscousCoulombModel
 from .policies import GainPolicy, SlopeFramePolicy, TrackFramePolicy, gain_weights_for
 from .population import Population, PopulationState
 
@@ -21,6 +21,7 @@ __all__ = [
     "PopulationState",
     "SlopeFramePolicy",
     "TrackFramePolicy",
+    "ViscousCoulombModel",
     "control_fitness",
     "gain_weights_for",
     "inverse_model",

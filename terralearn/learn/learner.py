@@ -197,6 +197,15 @@ class LearnerConfig(eqx.Module):
         (1: the paper's and the default, from the current state only).
     gain_smoothing_time : time constant [s] of a first-order filter between the control
         population's best gains and the gains that act (0: the best acts, the paper's).
+    evidence_center : where each step's evidence is linearised (its probes' centre):
+        ``"best"``, the GA's best member; ``"located"``, the located estimate for every
+        coefficient whose located solution lies inside the bounds and rests on more than
+        ``D`` located steps, the GA's best for the others (recursive Gauss-Newton); ``"auto"``
+        (the default), ``"located"`` for a model whose coefficients share contacts (its
+        ``contact_groups``, as :class:`~terralearn.learn.ViscousCoulombModel`'s), ``"best"``
+        otherwise. Linearised at a GA best that wanders along a valley of two coupled
+        coefficients, the evidence was biased: 95% intervals held the truth on 62-88% of 16
+        runs (docs/learner.md section 14).
     """
 
     dynamics_size: int = eqx.field(static=True, default=8)
@@ -251,6 +260,7 @@ class LearnerConfig(eqx.Module):
     innovation_gate: float = 3.0
     innovation_move_bound: float = 3.0
     gain_smoothing_time: float = 0.0
+    evidence_center: str = eqx.field(static=True, default="auto")
 
     def traced(self) -> LearnerConfig:
         """A copy with every float setting (thresholds, rates, times, weights' scales) as a
@@ -497,7 +507,7 @@ class Learner(eqx.Module):
     """
 
     config: LearnerConfig
-    model: FrictionModel
+    model: eqx.Module  # a model structure (models.py): FrictionModel by default
     policy: GainPolicy
     context: ModelContext
     control_context: ModelContext
@@ -538,6 +548,10 @@ class Learner(eqx.Module):
             )
         if not float(config.innovation_gate) > 0.0:
             raise ValueError(f"innovation_gate: {config.innovation_gate}; must be > 0 (inf: off)")
+        if config.evidence_center not in ("auto", "best", "located"):
+            raise ValueError(
+                f"evidence_center: {config.evidence_center!r} is not 'auto', 'best' or 'located'"
+            )
         if config.fallback_rule not in ("threshold", "compare"):
             raise ValueError(
                 f"fallback_rule: {config.fallback_rule!r} is not 'threshold' or 'compare'"
@@ -591,6 +605,15 @@ class Learner(eqx.Module):
             look_ahead=scenario.look_ahead,
             dynamics_population=dyn,
             control_population=ctrl,
+        )
+
+    @property
+    def located_center(self) -> bool:
+        """Whether the evidence is linearised at the located estimate
+        (``LearnerConfig.evidence_center``)."""
+        center = self.config.evidence_center
+        return center == "located" or (
+            center == "auto" and bool(getattr(self.model, "contact_groups", ()))
         )
 
     @property
@@ -864,7 +887,20 @@ class Learner(eqx.Module):
         # the evidence prior in the window fitness keeps from drifting where the recent
         # window is silent
         theta_prev = state.dynamics.best
-        step_size = _probe_step(theta_prev)
+        center = theta_prev
+        if self.located_center:
+            # the located estimate where it exists inside the bounds (recursive Gauss-Newton
+            # linearises at its own estimate), else the GA's best
+            A_loc, b_loc = self._system(state.located_information, state.located_gradient)
+            theta_loc = fit.spd_inverse(A_loc) @ b_loc
+            usable = (
+                jnp.isfinite(theta_loc)
+                & (theta_loc >= self.model.lower)
+                & (theta_loc <= self.model.upper)
+                & (state.located_count > D)
+            )
+            center = jnp.where(usable, theta_loc, theta_prev)
+        step_size = _probe_step(center)
 
         def probes_around(center, step):
             offsets = [jnp.zeros((1, D)), jnp.diag(step), -jnp.diag(step)]
@@ -876,7 +912,7 @@ class Learner(eqx.Module):
                 ]
             return center + jnp.concatenate(offsets, axis=0)
 
-        probes = probes_around(theta_prev, step_size)
+        probes = probes_around(center, step_size)
         n_probe = self.probe_count
         use_chains = c.fitness != "paper" and self.chain_count > 0
         K1 = self.chain_count + 1
@@ -1032,7 +1068,7 @@ class Learner(eqx.Module):
                 predictions, chain_out = two_leg(rows, P, n_probe), None
             probe_predictions = predictions[P * W :]
             probe_first_leg = state.probe_first_leg  # unused: the chain runs within the step
-            lin_center, lin_step = theta_prev, step_size
+            lin_center, lin_step = center, step_size
             q, window_error = dynamics_fitness(members, predictions[: P * W].reshape(P, W, -1))
         # prior-data conflict: the recent window alone prefers another member by far (its
         # whitened error under conflict_ratio times the fittest member's), so the accumulated
@@ -1126,6 +1162,13 @@ class Learner(eqx.Module):
             far = jax.vmap(fit.pose_error, (0, None))(probe_predictions[2 * D + 1 :], targets[-1])
             worse = whitened(far) >= whitened(r0) + c.range_margin  # NaN: False
             located = worse[:D] & worse[D:]
+            # coefficients of one contact are located together: a step that locates one
+            # locates the others (a column masked out of a correlated pair holds it at the
+            # linearisation point, and the other absorbs its error; docs/learner.md
+            # section 14)
+            for group in getattr(self.model, "contact_groups", ()):
+                together = jnp.any(located[jnp.array(group)])
+                located = located.at[jnp.array(group)].set(together)
         else:
             located = jnp.ones((D,), bool)
         r0 = jnp.where(finite, r0, 0.0)
