@@ -148,6 +148,11 @@ def _report(results, walls, plots, machine) -> list[str]:
         row("terralearn (JAX)", "paper (Table 2)", paper),
         row("NumPy, same step (`benchmarks/numpy_learner.py`)", "paper (Table 2)", numpy_row),
         row("terralearn (JAX)", "default (window fitness)", lat["default"]),
+        row(
+            "terralearn (JAX)",
+            "default, `ViscousCoulombModel` (four coefficients)",
+            lat["default_viscous_coulomb"],
+        ),
         "",
         f"terralearn's step is {numpy_row['median_ms'] / paper['median_ms']:.0f}x faster than the "
         f"NumPy implementation of the same step (medians) and "

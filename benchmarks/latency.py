@@ -17,7 +17,7 @@ import numpy as np
 from terralearn import Scenario
 from terralearn.experiment.learner_run import online_step_times
 from terralearn.experiment.run import baseline_controller, simulate
-from terralearn.learn import Learner, LearnerConfig
+from terralearn.learn import Learner, LearnerConfig, ViscousCoulombModel
 
 from .numpy_learner import NumpyLearner
 
@@ -29,8 +29,8 @@ def measurements(scenario: Scenario, steps: int) -> np.ndarray:
     return np.asarray(result.trace.measurement)
 
 
-def jax_row(scenario, config, zs) -> dict:
-    learner = Learner.for_scenario(scenario, config)
+def jax_row(scenario, config, zs, model=None) -> dict:
+    learner = Learner.for_scenario(scenario, config, model=model)
     start = time.perf_counter()
     times, _ = online_step_times(learner, scenario, jax.random.key(0), zs)
     total = time.perf_counter() - start
@@ -65,6 +65,8 @@ def run(steps=300, numpy_steps=100, sizes=(8, 64, 512), horizons=(1, 2, 20)) -> 
     out = {
         "paper": jax_row(scenario, paper, zs),
         "default": jax_row(scenario, LearnerConfig(), zs),
+        # four coefficients (docs/learner.md section 14): what a richer structure costs
+        "default_viscous_coulomb": jax_row(scenario, LearnerConfig(), zs, ViscousCoulombModel()),
         "numpy_paper": numpy_row(scenario, paper, zs[:numpy_steps]),
         "sizes": {},
         "horizons": {},

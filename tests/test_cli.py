@@ -1,3 +1,5 @@
+import contextlib
+import io
 import json
 import subprocess
 import sys
@@ -254,16 +256,17 @@ def test_sweep_of_the_learner_reports_it_beside_the_baseline():
         assert len(run["K"]) == 6 and run["laps"] == 1
 
 
-def test_sweep_of_the_separated_friction_model(capsys):
+def test_sweep_of_the_separated_friction_model():
     # the learner with the viscous and the Coulomb parts apart (docs/learner.md section
     # 14), on a terrain where they are tied (c_w = mu_w = 1, given explicitly: the same
     # physics bit for bit) and one where they are not (c_w = 3), one lap of four seeds
     from terralearn import cli
     from terralearn.experiment.batch import terrain_grid, terrain_value
 
-    args = ["sweep", "--controller", "ga", "--model", "viscous-coulomb", "--c-w", "1,3"]
-    assert cli.main([*args, "--seeds", "4", "--laps", "1", "--json"]) == 0
-    out = json.loads(capsys.readouterr().out)
+    args = ["--controller", "ga", "--model", "viscous-coulomb", "--c-w", "1,3"]
+    proc = _run("sweep", *args, "--seeds", "4", "--laps", "1", "--json")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
     assert out["model"] == "viscous-coulomb"
     assert out["coefficients"] == ["mu_s", "mu_w", "c_s", "c_w"]
     assert sorted((r["c_w"], r["seed"]) for r in out["runs"]) == [
@@ -285,8 +288,10 @@ def test_sweep_of_the_separated_friction_model(capsys):
     assert sum(held) >= 0.9 * len(held)  # calibrated 95% intervals (issue 3: >= 90%)
     # the table names every coefficient and shows the viscous column the grid sets
     terrains = terrain_grid([30.0], [5.0], [1.0], c_w=[1.0, 3.0])
-    cli._print_sweep(out, terrains, out["runs"], None)
-    table = capsys.readouterr().out
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        cli._print_sweep(out, terrains, out["runs"], None)
+    table = printed.getvalue()
     assert "| slope | mu_s | mu_w | c_w |" in table
     assert "mu_s, mu_w, c_s, c_w: truth in the final 95% interval" in table
     assert table.count("| 30 | 5 | 1 | 3 |") == 1

@@ -4,7 +4,10 @@ A model structure is data: an ``equinox.Module`` with
 
 * ``names``, ``units``, ``lower``, ``upper`` - one entry per coefficient of ``theta_d``;
 * ``predict(theta, state, action, context) -> next_state`` over one control period;
-* ``equations(theta, low, high, identifiable) -> str`` - the model printed as physics.
+* ``equations(theta, low, high, identifiable) -> str`` - the model printed as physics;
+* optionally ``contact_groups`` - tuples of coefficient indices that act on the same
+  contacts (strongly coupled in the data): the learner locates each group as one and
+  linearises its evidence at the located estimate (``docs/learner.md`` section 14).
 
 The GA, the fitness and the identifiability analysis only use this interface, so a user
 can learn another structure (more friction terms, a polynomial correction as the paper's
