@@ -124,6 +124,8 @@ CONFIG_ERRORS = [
     ("[learner]\nrange_factor = 1.0\n", "learner.range_factor"),
     ("[learner]\nrange_test = 1\n", "learner.range_test"),
     ("[scenario]\nslope_deg = 75.0\n", "scenario.slope_deg"),
+    ("[scenario]\nc_w = -3.0\n", "scenario.c_w"),
+    ('[learner]\nevidence_center = "mean"\n', "learner.evidence_center"),
     ("[scenario.vehicle]\nmass = -1.0\n", "scenario.vehicle.mass"),
     ("[network]\nepisodes = 0\n", "network.episodes"),
     ("[tables]\nx = 1\n", "tables"),
@@ -168,7 +170,7 @@ def test_config_parse_applies_every_table():
     config = experiment_config.parse(
         {
             "run": {"seeds": 3},
-            "scenario": {"slope_deg": 20.0, "mu_w": 0.6, "vehicle": {"mass": 2.0}},
+            "scenario": {"slope_deg": 20.0, "mu_w": 0.6, "c_w": 2.5, "vehicle": {"mass": 2.0}},
             "baseline": {"speed_gain": 5.0},
             "learner": {
                 "window": 6,
@@ -182,6 +184,11 @@ def test_config_parse_applies_every_table():
     assert config.run.seeds == 3 and config.baseline.speed_gain == 5.0
     assert abs(float(config.scenario.terrain.slope) - 0.349066) < 1e-5
     assert float(config.scenario.vehicle.mass) == 2.0 and config.learner.window == 6
+    # the viscous part apart from the Coulomb mu_w; mu_s's left tied (docs/model.md)
+    terrain = config.scenario.terrain
+    assert float(terrain.value("c_w")) == 2.5 and float(terrain.value("mu_w")) == 0.6
+    assert terrain.c_s is None and float(terrain.value("c_s")) == float(terrain.mu_s)
+    assert config.to_dict()["scenario"]["c_w"] == 2.5 and "c_s" not in config.to_dict()["scenario"]
     assert config.learner.challengers == 0  # 0 disables the challengers
     assert config.learner.range_test is False
     assert config.network.episodes == 32
