@@ -7,6 +7,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
@@ -186,7 +187,7 @@ def test_config_parse_applies_every_table():
     assert float(config.scenario.vehicle.mass) == 2.0 and config.learner.window == 6
     # the viscous part apart from the Coulomb mu_w; mu_s's left tied (docs/model.md)
     terrain = config.scenario.terrain
-    assert float(terrain.value("c_w")) == 2.5 and float(terrain.value("mu_w")) == 0.6
+    assert float(terrain.value("c_w")) == 2.5 and float(terrain.value("mu_w")) == np.float32(0.6)
     assert terrain.c_s is None and float(terrain.value("c_s")) == float(terrain.mu_s)
     assert config.to_dict()["scenario"]["c_w"] == 2.5 and "c_s" not in config.to_dict()["scenario"]
     assert config.learner.challengers == 0  # 0 disables the challengers
