@@ -14,6 +14,9 @@ import sys
 CONTROLLERS = ("baseline", "ga", "nn")
 #: the learner's dynamics model structures (``--model``; terralearn/learn/models.py)
 MODELS = ("appendix", "viscous-coulomb")
+#: each viscous coefficient and its Coulomb one (terralearn.dynamics.terrain.TIED; spelled
+#: out here so that the argument checks need not import the package)
+_TIED = (("c_s", "mu_s"), ("c_w", "mu_w"))
 
 
 class _Parser(argparse.ArgumentParser):
@@ -258,7 +261,7 @@ def _model(args, scenario):
     if not getattr(args, "known_friction", False):
         return model()
     terrain = scenario.terrain
-    for c, mu in (("c_s", "mu_s"), ("c_w", "mu_w")):
+    for c, mu in _TIED:
         if args.model == "appendix" and float(terrain.value(c)) != float(terrain.value(mu)):
             raise UsageError(
                 f"argument --{c.replace('_', '-')}: the appendix model ties {c} to {mu}; with"
@@ -299,7 +302,7 @@ def _terrain_keys(scenario) -> dict:
 def _terrain_text(out: dict) -> str:
     """``slope=.. deg mu_s=.. mu_w=..``, with the viscous coefficients where not tied."""
     text = f"slope={out['slope_deg']:.1f} deg mu_s={out['mu_s']:g} mu_w={out['mu_w']:g}"
-    for c, mu in (("c_s", "mu_s"), ("c_w", "mu_w")):
+    for c, mu in _TIED:
         if out[c] != out[mu]:
             text += f" {c}={out[c]:g}"
     return text

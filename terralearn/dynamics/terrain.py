@@ -27,6 +27,9 @@ from jaxtyping import Array, Float
 
 from .._types import Point, Scalar
 
+#: each viscous coefficient and the Coulomb one it is tied to where unset (Eq. 21)
+TIED = {"c_s": "mu_s", "c_w": "mu_w"}
+
 
 class TerrainSample(eqx.Module):
     """Local terrain properties at one point and time.
@@ -137,7 +140,7 @@ class Terrain(eqx.Module):
         if name not in self.COEFFICIENTS:
             raise ValueError(f"coefficient: {name!r} is not one of {', '.join(self.COEFFICIENTS)}")
         value = getattr(self, name)
-        return getattr(self, "mu_" + name[2:]) if value is None else value
+        return getattr(self, TIED[name]) if value is None else value
 
     @property
     def is_uniform(self) -> bool:

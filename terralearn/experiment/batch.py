@@ -221,11 +221,11 @@ def terrain_grid(slopes_deg, mu_s, mu_w, c_s=None, c_w=None) -> list[dict]:
 def terrain_value(terrain: dict, name: str) -> float:
     """Coefficient ``name`` of a grid terrain, a viscous one tied to its Coulomb one where
     the grid leaves it out (``Terrain.value``'s rule)."""
+    from ..dynamics.terrain import TIED
+
     if name in terrain:
         return terrain[name]
-    if name in ("c_s", "c_w"):
-        return terrain["mu_" + name[2:]]
-    raise KeyError(name)
+    return terrain[TIED[name]]  # KeyError for a name that is neither
 
 
 def campaign(
