@@ -670,8 +670,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(json.dumps(out, allow_nan=False))
             else:
                 _print_table(out)
-    except UsageError as error:
-        print(f"terralearn: error: {error}", file=sys.stderr)
+    except UsageError as error:  # argparse's own prefix, so every refusal reads alike
+        print(f"terralearn {args.command}: error: {error}", file=sys.stderr)
         return 2
     return 0
 

@@ -44,6 +44,8 @@ def test_bad_input_is_one_line_exit_2(args, name):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and name in lines[0]
+    # argparse's refusals and terralearn's own read alike
+    assert lines[0].startswith("terralearn run: error: argument ")
     assert "Traceback" not in proc.stderr and proc.stdout == ""
 
 
@@ -178,6 +180,8 @@ def test_bad_sweep_input_is_one_line_exit_2(args, name):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and name in lines[0]
+    # argparse's refusals and terralearn's own read alike
+    assert lines[0].startswith("terralearn sweep: error: argument ")
     assert "Traceback" not in proc.stderr and proc.stdout == ""
 
 
