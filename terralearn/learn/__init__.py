@@ -1,6 +1,6 @@
 """The co-evolving GA learner: operators, populations, models, policies, fitness."""
 
-from . import neural
+from . import checkpoint, neural
 from .fitness import control_fitness, inverse_model, window_dynamics_fitness
 from .learner import Estimates, Learner, LearnerConfig, LearnerInfo, LearnerState, OnlineLearner
 from .models import FrictionModel, ModelContext, ViscousCoulombModel
@@ -25,6 +25,7 @@ __all__ = [
     "control_fitness",
     "gain_weights_for",
     "inverse_model",
+    "checkpoint",
     "neural",
     "window_dynamics_fitness",
 ]

@@ -39,8 +39,8 @@ from ..control import BaselineParams, Observation, baseline_policy, observe
 from ..dynamics import MoreauStepper
 from ..scenario import Scenario
 from ..tracks import Track
+from . import checkpoint, operators
 from . import fitness as fit
-from . import operators
 from .models import FrictionModel, ModelContext
 from .policies import GainPolicy
 from .population import Population, PopulationState
@@ -1564,6 +1564,20 @@ class OnlineLearner(eqx.Module):
             return eqx.combine(dynamic, static).step(state, measurement, time)
 
         return step
+
+    def save(self, path, state, time, metadata: dict | None = None) -> None:
+        """Write ``state`` after the step at ``time`` [s] to ``path``, atomically, to resume
+        after a restart (:mod:`terralearn.learn.checkpoint`; its header names the learned
+        coefficients and gains)."""
+        checkpoint.save(path, self, state, time, metadata)
+
+    def restore(self, path):
+        """``(state, time)`` saved by :meth:`save`: pass ``state`` to the next ``step``, at
+        ``time`` plus one control period; the steps give the numbers of an uninterrupted
+        run. ``ValueError`` naming the file where it is not a state of this learner's
+        layout (another model structure, population sizes, window or horizons)."""
+        state, time, _ = checkpoint.load(path, self)
+        return state, time
 
     def init(self, key: Key, measurement):
         key_controller, _ = jax.random.split(key)

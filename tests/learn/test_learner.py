@@ -160,6 +160,40 @@ def test_online_state_keeps_its_types_so_the_step_compiles_once(icy_run, shared_
 
 
 @ONLINE
+def test_a_restored_state_resumes_the_run_bit_for_bit(icy_run, shared_program, tmp_path):
+    # a rover restarted mid-drive: the state saved after 25 periods, read back by another
+    # OnlineLearner of the same configuration, and driven on; its actions and estimates are
+    # those of the run that never stopped
+    scenario, learner, result = icy_run
+    online = OnlineLearner(learner=learner, scenario=scenario)
+    with shared_program("icy-step"):
+        step = online.compiled_step()
+    z = result.trace.measurement[:50]
+
+    def drive(state, periods):
+        actions = []
+        for k in periods:
+            state, action, info = step(state, z[k], np.float32(k * 0.2))
+            actions.append(np.asarray(action))
+        return state, actions, info
+
+    start = online.init(jax.random.key(7), z[0])
+    _, through, info_through = drive(start, range(50))
+    halfway, first, _ = drive(start, range(25))
+    online.save(tmp_path / "rover.npz", halfway, 24 * 0.2)
+    restored, time = OnlineLearner(learner=learner, scenario=scenario).restore(
+        tmp_path / "rover.npz"
+    )
+    assert time == pytest.approx(24 * 0.2)
+    _, rest, info_rest = drive(restored, range(25, 50))
+    np.testing.assert_array_equal(np.array(first + rest), np.array(through))
+    for name in ("value", "low", "high"):
+        np.testing.assert_array_equal(
+            getattr(info_rest.estimates, name), getattr(info_through.estimates, name)
+        )
+
+
+@ONLINE
 def test_nan_measurement_does_not_corrupt_populations(icy_run):
     scenario, learner, result = icy_run
     online = OnlineLearner(learner=learner, scenario=scenario)
