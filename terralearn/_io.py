@@ -19,3 +19,13 @@ def atomic_write(path: str | Path, data: bytes) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def checked_header(path, header, file_format: str, version: int, what: str) -> dict:
+    """``header`` (a saved file's decoded JSON header) if it names ``file_format`` at
+    ``version``; otherwise ``ValueError`` naming the file as not a ``what``."""
+    if not isinstance(header, dict) or header.get("format") != file_format:
+        raise ValueError(f"{path}: not a {what}")
+    if header.get("version") != version:
+        raise ValueError(f"{path}: unsupported {what} version {header.get('version')}")
+    return header

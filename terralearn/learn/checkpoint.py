@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._io import atomic_write
+from .._io import atomic_write, checked_header
 
 FORMAT = "terralearn-learner-state"
 VERSION = 1
@@ -112,11 +112,7 @@ def read_header(path: str | Path) -> dict:
             header = json.loads(archive["header"].tobytes())
     except (OSError, ValueError, KeyError, zipfile.BadZipFile, UnicodeDecodeError) as error:
         raise ValueError(f"{path}: not a terralearn learner state ({error})") from None
-    if not isinstance(header, dict) or header.get("format") != FORMAT:
-        raise ValueError(f"{path}: not a terralearn learner state")
-    if header.get("version") != VERSION:
-        raise ValueError(f"{path}: unsupported learner state version {header.get('version')}")
-    return header
+    return checked_header(path, header, FORMAT, VERSION, "terralearn learner state")
 
 
 def load(path: str | Path, online):

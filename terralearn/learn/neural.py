@@ -38,7 +38,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float
 
-from .._io import atomic_write
+from .._io import atomic_write, checked_header
 from .._types import Action, Key
 from ..control import Observation
 from ..experiment.loop import closed_loop
@@ -548,11 +548,7 @@ def read_header(path: str | Path) -> dict:
         header = json.loads(line)
     except (json.JSONDecodeError, UnicodeDecodeError):
         raise ValueError(f"{path}: not a terralearn network file") from None
-    if not isinstance(header, dict) or header.get("format") != _FORMAT:
-        raise ValueError(f"{path}: not a terralearn network file")
-    if header.get("version") != _VERSION:
-        raise ValueError(f"{path}: unsupported network file version {header.get('version')}")
-    return header
+    return checked_header(path, header, _FORMAT, _VERSION, "terralearn network file")
 
 
 def load(path: str | Path) -> NetworkComparator:
