@@ -356,6 +356,35 @@ class LearnerState(eqx.Module):
     probe_first_leg: Float[Array, "R 6"]
 
 
+#: what a learner carries from an earlier drive into a warm start (:meth:`Learner.warm_started`):
+#: the dynamics population's best (among fresh uniform members), the control population (the
+#: gains), the residual statistics (the sensor's noise) and the acting gains. Not the
+#: histories and everything tied to the last steps of that drive (the window, the carried
+#: velocities and the challengers' smoothed errors, the kernel trails of the last scores,
+#: the smoothed errors and the switching state), nor the PRNG key: they start afresh.
+KNOWLEDGE = (
+    "dynamics",
+    "control",
+    "residual_ss",
+    "residual_count",
+    "residual_lag",
+    "acting_gains",
+)
+#: the accumulated evidence, carried as well only with ``warm_started(..., evidence=True)``:
+#: it makes the intervals narrow from the first period, and wrong where the ground is not
+#: the same (``docs/learner.md`` section 15)
+EVIDENCE = (
+    "information",
+    "gradient",
+    "score_products",
+    "located_information",
+    "located_gradient",
+    "located_products",
+    "located_count",
+    "located_kernel",
+)
+
+
 class LearnerInfo(eqx.Module):
     """Per-step output for the trace."""
 
@@ -380,6 +409,10 @@ class LearnerInfo(eqx.Module):
 
 #: transitions in the residual statistics before a step's evidence is whitened and counted
 MIN_WHITENING_RESIDUALS = 5.0
+
+
+def _is_none(x) -> bool:
+    return x is None
 
 
 def _strong(leaf):
@@ -517,6 +550,10 @@ class Learner(eqx.Module):
     look_ahead: Float[Array, ""] | float
     dynamics_population: Population
     control_population: Population
+    #: a state of an earlier drive whose KNOWLEDGE fields ``init`` starts from (warm start),
+    #: and its EVIDENCE fields too where ``prior_evidence``
+    prior: LearnerState | None = None
+    prior_evidence: bool = eqx.field(static=True, default=False)
 
     @classmethod
     def for_scenario(
@@ -607,6 +644,25 @@ class Learner(eqx.Module):
             control_population=ctrl,
         )
 
+    def warm_started(self, knowledge: LearnerState, evidence: bool = False) -> Learner:
+        """This learner, starting each run from what ``knowledge`` had learned: a state of
+        a learner of the same layout (the end of an earlier drive: a batch run's
+        ``controller_state``, or :meth:`OnlineLearner.restore`'s). ``init`` then carries
+        over its :data:`KNOWLEDGE` (the dynamics population's best among fresh uniform
+        members, the control population, the residual statistics, the acting gains) and
+        starts the rest afresh: a rover on known ground the next day, wherever it stands.
+        Every interval rests on this drive's data only, so knowledge from other ground
+        does not make them lie.
+
+        ``evidence``: carry the accumulated evidence (:data:`EVIDENCE`) as well, for ground
+        known to be the same: the intervals are then narrow from the first period, and
+        wrong, reported identifiable, where the ground differs (measured in
+        ``docs/learner.md`` section 15). The settings are this learner's
+        (``min_learning_time`` still holds the baseline in control for that long; set it
+        lower to let the carried gains act sooner)."""
+        learner = eqx.tree_at(lambda le: le.prior, self, knowledge, is_leaf=_is_none)
+        return dataclasses.replace(learner, prior_evidence=bool(evidence))
+
     @property
     def located_center(self) -> bool:
         """Whether the evidence is linearised at the located estimate
@@ -681,7 +737,7 @@ class Learner(eqx.Module):
         features = self.policy.features(observation)
         zero = jnp.zeros((), float)
         centre = 0.5 * (self.model.lower + self.model.upper)
-        return LearnerState(
+        fresh = LearnerState(
             key=key,
             dynamics=self.dynamics_population.init(key_d),
             control=self.control_population.init(key_c),
@@ -724,6 +780,34 @@ class Learner(eqx.Module):
             probe_step=_probe_step(centre),
             probe_first_leg=jnp.zeros((self.probe_count, 6)),
         )
+        return fresh if self.prior is None else self._carry_over(fresh)
+
+    def _carry_over(self, fresh: LearnerState) -> LearnerState:
+        """``fresh`` with the prior's :data:`KNOWLEDGE` (shapes checked: a prior of another
+        layout is a ``ValueError`` naming the field)."""
+        carried = []
+        names = KNOWLEDGE + (EVIDENCE if self.prior_evidence else ())
+        for name in names:
+            old, new = getattr(self.prior, name), getattr(fresh, name)
+            same = jax.tree.structure(old) == jax.tree.structure(new) and all(
+                jnp.shape(a) == jnp.shape(b)
+                for a, b in zip(jax.tree.leaves(old), jax.tree.leaves(new), strict=True)
+            )
+            if not same:
+                raise ValueError(
+                    f"knowledge: its {name} has another layout than this learner's (another"
+                    " model structure, population size or policy form)"
+                )
+            old = jax.tree.map(lambda a, b: jnp.asarray(a, b.dtype), old, new)
+            if name == "dynamics":
+                # the earlier drive's best among fresh uniform members: on the same ground it
+                # wins at once; on other ground the others search as in a cold start (the
+                # carried population had contracted around the old coefficients)
+                old = eqx.tree_at(
+                    lambda p: (p.members, p.best), new, (new.members.at[0].set(old.best), old.best)
+                )
+            carried.append(old)
+        return eqx.tree_at(lambda s: [getattr(s, n) for n in names], fresh, carried)
 
     # ------------------------------------------------------------ estimates
     def _residual_variance(self, state: LearnerState, inflated=True):
@@ -1578,6 +1662,14 @@ class OnlineLearner(eqx.Module):
         layout (another model structure, population sizes, window or horizons)."""
         state, time, _ = checkpoint.load(path, self)
         return state, time
+
+    def warm_started(self, path, evidence: bool = False) -> OnlineLearner:
+        """This online learner, starting from the knowledge saved in ``path`` by
+        :meth:`save` (:meth:`Learner.warm_started`, ``evidence`` as there): the next day's
+        drive, with a fresh estimator, histories and key."""
+        state, _ = self.restore(path)
+        learner = self.learner.warm_started(state[1], evidence)
+        return eqx.tree_at(lambda online: online.learner, self, learner)
 
     def init(self, key: Key, measurement):
         key_controller, _ = jax.random.split(key)

@@ -193,6 +193,67 @@ def test_a_restored_state_resumes_the_run_bit_for_bit(icy_run, shared_program, t
         )
 
 
+def test_a_warm_start_carries_what_was_learned_and_starts_the_drive_afresh(icy_run):
+    # the next day on the same ground: the learner starts from the icy drive's final state
+    from terralearn.control import observe
+    from terralearn.learn.learner import EVIDENCE, KNOWLEDGE
+
+    scenario, learner, result = icy_run
+    day_one = result.controller_state
+    obs = observe(
+        scenario.track,
+        scenario.start,
+        scenario.desired_speed,
+        scenario.look_ahead,
+        scenario.terrain.slope,
+        scenario.vehicle.cg_to_rear,
+    )
+    cold = learner.init(jax.random.key(8), obs)
+    warm = learner.warm_started(day_one)
+    warm_state = warm.init(jax.random.key(8), obs)
+    sure = learner.warm_started(day_one, evidence=True)
+    sure_state = sure.init(jax.random.key(8), obs)
+
+    def same(a, b):
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+    for name in KNOWLEDGE:
+        if name != "dynamics":
+            same(getattr(warm_state, name), getattr(day_one, name))
+            same(getattr(sure_state, name), getattr(day_one, name))
+    # the dynamics population: the day's best among the fresh members of a cold start
+    for state in (warm_state, sure_state):
+        same(state.dynamics.best, day_one.dynamics.best)
+        same(state.dynamics.members[0], day_one.dynamics.best)
+        same(state.dynamics.members[1:], cold.dynamics.members[1:])
+    for name in EVIDENCE:  # by default every interval rests on the new drive's data only
+        same(getattr(warm_state, name), getattr(cold, name))
+        same(getattr(sure_state, name), getattr(day_one, name))
+    known = learner.estimates(day_one)
+    assert bool(known.identifiable[1]) and abs(float(known.value[1]) / 0.6 - 1.0) < 0.05
+    # a cold start knows nothing; a warm one reports the day's mu_w (the GA's best), not
+    # identifiable until the new drive's data locate it; with the evidence, the day's
+    # interval and flag from the first period on
+    assert not np.any(np.asarray(learner.estimates(cold).identifiable))
+    warm_est = warm.estimates(warm_state)
+    assert not np.any(np.asarray(warm_est.identifiable))
+    assert abs(float(warm_est.value[1]) / 0.6 - 1.0) < 0.05
+    for name in ("value", "low", "high", "identifiable"):
+        np.testing.assert_array_equal(
+            getattr(sure.estimates(sure_state), name), getattr(known, name)
+        )
+    # the drive itself starts afresh: no history, no switch, the new run's key
+    for name in ("valid", "poses", "chain_velocities", "chain_error", "learned_active", "steps"):
+        same(getattr(warm_state, name), getattr(cold, name))
+    assert np.isnan(float(warm_state.first_switch_time))
+    same(jax.random.key_data(warm_state.key), jax.random.key_data(cold.key))
+    # knowledge of another layout is refused, naming the field
+    other = Learner.for_scenario(scenario, LearnerConfig(control_size=16)).warm_started(day_one)
+    with pytest.raises(ValueError, match="knowledge: its control"):
+        other.init(jax.random.key(8), obs)
+
+
 @ONLINE
 def test_nan_measurement_does_not_corrupt_populations(icy_run):
     scenario, learner, result = icy_run
