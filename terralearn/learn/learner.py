@@ -551,9 +551,10 @@ class Learner(eqx.Module):
     dynamics_population: Population
     control_population: Population
     #: a state of an earlier drive whose KNOWLEDGE fields ``init`` starts from (warm start),
-    #: and its EVIDENCE fields too where ``prior_evidence``
-    prior: LearnerState | None = None
-    prior_evidence: bool = eqx.field(static=True, default=False)
+    #: and its EVIDENCE fields too where ``prior_evidence``; ``None``, ``False``: a cold start
+    #: (no defaults, so that a subclass may add fields without them)
+    prior: LearnerState | None
+    prior_evidence: bool = eqx.field(static=True)
 
     @classmethod
     def for_scenario(
@@ -642,6 +643,8 @@ class Learner(eqx.Module):
             look_ahead=scenario.look_ahead,
             dynamics_population=dyn,
             control_population=ctrl,
+            prior=None,
+            prior_evidence=False,
         )
 
     def warm_started(self, knowledge: LearnerState, evidence: bool = False) -> Learner:
