@@ -35,7 +35,7 @@ def _is_key(x) -> bool:
     return jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
-def _layout(tree) -> list[list]:
+def layout(tree) -> list[list]:
     """``[path, shape, dtype]`` of every array of ``tree`` (arrays or shape structs), in
     flattening order."""
     leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
@@ -88,7 +88,7 @@ def save(path: str | Path, online, state, time, metadata: dict | None = None) ->
         **_summary(online, state),
         "names": list(online.learner.model.names),
         "key_impls": key_impls,
-        "layout": _layout(state),
+        "layout": layout(state),
         "metadata": metadata or {},
     }
     arrays = {
@@ -131,7 +131,7 @@ def load(path: str | Path, online):
         )
     measurement = jnp.zeros(3)  # only the state's layout is wanted: nothing runs
     like = jax.eval_shape(online.init, jax.random.key(0), measurement)
-    expected = _layout(like)
+    expected = layout(like)
     if len(header["layout"]) != len(expected):
         raise ValueError(
             f"{path}: saved for another learner layout: {len(header['layout'])} arrays in the"

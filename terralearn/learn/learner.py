@@ -786,22 +786,18 @@ class Learner(eqx.Module):
         return fresh if self.prior is None else self._carry_over(fresh)
 
     def _carry_over(self, fresh: LearnerState) -> LearnerState:
-        """``fresh`` with the prior's :data:`KNOWLEDGE` (shapes checked: a prior of another
-        layout is a ``ValueError`` naming the field)."""
+        """``fresh`` with the prior's :data:`KNOWLEDGE` (and :data:`EVIDENCE` where
+        ``prior_evidence``); a prior of another layout (the checkpoint's
+        :func:`~terralearn.learn.checkpoint.layout`) is a ``ValueError`` naming the field."""
         carried = []
         names = KNOWLEDGE + (EVIDENCE if self.prior_evidence else ())
         for name in names:
             old, new = getattr(self.prior, name), getattr(fresh, name)
-            same = jax.tree.structure(old) == jax.tree.structure(new) and all(
-                jnp.shape(a) == jnp.shape(b)
-                for a, b in zip(jax.tree.leaves(old), jax.tree.leaves(new), strict=True)
-            )
-            if not same:
+            if checkpoint.layout(old) != checkpoint.layout(new):
                 raise ValueError(
                     f"knowledge: its {name} has another layout than this learner's (another"
                     " model structure, population size or policy form)"
                 )
-            old = jax.tree.map(lambda a, b: jnp.asarray(a, b.dtype), old, new)
             if name == "dynamics":
                 # the earlier drive's best among fresh uniform members: on the same ground it
                 # wins at once; on other ground the others search as in a cold start (the
