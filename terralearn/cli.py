@@ -91,6 +91,45 @@ def build_parser() -> argparse.ArgumentParser:
         help="--controller ga: give the learner the true mu_s, mu_w (its friction model pinned"
         " to them, +-0.1%%): the control side alone",
     )
+    run.add_argument(
+        "--config",
+        metavar="FILE.toml",
+        help="a reproduce configuration: its [scenario], [baseline], [learner] and [network]"
+        " tables (--slope, --mu-s, ... replace its terrain; [run] does not apply)",
+    )
+    run.add_argument(
+        "--learner",
+        default="default",
+        help="--controller ga: the learner's configuration, default or paper (Table 2)",
+    )
+    run.add_argument(
+        "--warm-start",
+        metavar="FILE",
+        help="--controller ga: start from what an earlier drive learned, saved in FILE by"
+        " --save-state or a rover's OnlineLearner.save (its best model, gains and"
+        " populations; this drive's intervals rest on this drive's data alone)",
+    )
+    run.add_argument(
+        "--warm-evidence",
+        action="store_true",
+        help="--warm-start: carry the saved evidence too (narrow intervals from the start;"
+        " wrong ones where the ground differs)",
+    )
+    run.add_argument(
+        "--save-state",
+        metavar="FILE",
+        help="--controller ga: write the final learner state to FILE (for --warm-start, or a"
+        " rover's OnlineLearner.warm_started)",
+    )
+    run.add_argument(
+        "--trace",
+        metavar="FILE.parquet",
+        help="write the run's per-step trace here (one row per control period: states,"
+        " actions, who acted and, for ga, the learned coefficients, intervals and gains)",
+    )
+    run.add_argument(
+        "--force", action="store_true", help="replace an existing --save-state or --trace"
+    )
     sw = sub.add_parser(
         "sweep",
         help="many seeds on a grid of terrains as one compiled batch over every core",
@@ -176,6 +215,29 @@ def _validate_run(args) -> None:
         raise UsageError("argument --known-friction: only with --controller ga")
     if args.known_friction and 0.0 in (args.mu_s, args.mu_w, args.c_s, args.c_w):
         raise UsageError("argument --known-friction: needs every coefficient > 0 (a pinned range)")
+    if args.learner not in ("default", "paper"):
+        raise UsageError(
+            f"argument --learner: unknown configuration {args.learner!r} (choose from default,"
+            " paper)"
+        )
+    if args.controller != "ga":
+        learner_flags = (
+            ("--learner", args.learner != "default"),
+            ("--warm-start", args.warm_start is not None),
+            ("--save-state", args.save_state is not None),
+        )
+        for flag, given in learner_flags:
+            if given:
+                raise UsageError(f"argument {flag}: only with --controller ga")
+    if args.warm_evidence and args.warm_start is None:
+        raise UsageError("argument --warm-evidence: only with --warm-start")
+    if args.warm_start is not None and not os.path.isfile(args.warm_start):
+        raise UsageError(f"argument --warm-start: no such file {args.warm_start!r}")
+    if args.trace is not None and not args.trace.endswith(".parquet"):
+        raise UsageError(f"argument --trace: must end in .parquet, got {args.trace!r}")
+    for flag, path in (("--save-state", args.save_state), ("--trace", args.trace)):
+        if path is not None:
+            _check_new_file(flag, path, args.force)
     if args.controller != "nn":
         for flag, value in (("--network", args.network), ("--save-network", args.save_network)):
             if value is not None:
@@ -185,9 +247,20 @@ def _validate_run(args) -> None:
     if args.network is not None and not os.path.isfile(args.network):
         raise UsageError(f"argument --network: no such file {args.network!r}")
     if args.save_network is not None:
-        folder = os.path.dirname(os.path.abspath(args.save_network))
-        if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
-            raise UsageError(f"argument --save-network: cannot write to {folder!r}")
+        _check_writable("--save-network", args.save_network)
+
+
+def _check_writable(flag: str, path: str) -> None:
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
+        raise UsageError(f"argument {flag}: cannot write to {folder!r}")
+
+
+def _check_new_file(flag: str, path: str, force: bool) -> None:
+    """An output file: its folder writable, and not there already unless ``--force``."""
+    _check_writable(flag, path)
+    if os.path.exists(path) and not force:
+        raise UsageError(f"argument {flag}: {path!r} exists (--force replaces it)")
 
 
 def _validate_model(args) -> None:
@@ -208,10 +281,13 @@ def _enable_compilation_cache() -> None:
     jax.config.update("jax_compilation_cache_dir", path)
 
 
-def _scenario(args):
-    """The paper scenario with the terrain of ``--slope``, ``--mu-s`` and ``--mu-w``."""
-    from .scenario import Scenario
+def _scenario(args, base=None):
+    """``base`` (the configuration's scenario; default the paper's) with the terrain of
+    ``--slope``, ``--mu-s``, ``--mu-w``, ``--c-s`` and ``--c-w``."""
+    if base is None:
+        from .scenario import Scenario
 
+        base = Scenario.paper()
     changes = {}
     if args.slope is not None:
         changes["slope"] = math.radians(args.slope)
@@ -222,34 +298,93 @@ def _scenario(args):
     for name in ("c_s", "c_w"):
         if getattr(args, name, None) is not None:
             changes[name] = getattr(args, name)
-    return Scenario.paper().replace(**changes)
+    return base.replace(**changes)
+
+
+def _learner_config(args, config):
+    """The learner's settings: the configuration's ``[learner]`` table, or Table 2's with
+    ``--learner paper`` (which a ``[learner]`` table contradicts)."""
+    if args.learner != "paper":
+        return config.learner
+    import tomllib
+
+    from .learn import LearnerConfig
+
+    if args.config:
+        with open(args.config, "rb") as f:
+            if "learner" in tomllib.load(f):
+                raise UsageError("argument --learner: paper, but --config has a [learner] table")
+    return LearnerConfig.paper()
 
 
 def _run(args) -> dict:
+    config = _load_config(args.config)
+    scenario = _scenario(args, config.scenario)
+    terrain_keys = _terrain_keys(scenario)  # the values as given, not their float32 roundings
     _enable_compilation_cache()
     from .experiment import run_baseline
     from .experiment.run import summary
 
-    scenario = _scenario(args)
-    terrain_keys = _terrain_keys(scenario)  # the values as given, not their float32 roundings
     if args.controller == "ga":
-        from .experiment.learner_run import run_learner
+        out = _run_learner(args, scenario, _learner_config(args, config))
+    elif args.controller == "nn":
+        out = _run_network(args, scenario, config.network)
+    else:
+        result, wall = run_baseline(scenario, args.seed, args.laps, config.baseline)
+        out = {**summary("baseline", args.seed, args.laps, result.metrics, wall), "result": result}
+    out["trace_file"] = args.trace
+    if args.trace is not None:
+        from .experiment.traces import trace_table, write_parquet
 
-        out = run_learner(scenario, args.seed, args.laps, model=_model(args, scenario))
-        out["known_friction"] = bool(args.known_friction)
-        out["model"] = args.model
-        for key in ("learner", "result", "step_times_s"):
-            out.pop(key)
-        out.update(terrain_keys)
-        return out
-    if args.controller == "nn":
-        out = _run_network(args, scenario)
-        out.pop("result")
-        out.pop("step_times_s", None)
-        out.update(terrain_keys)
-        return out
-    result, wall = run_baseline(scenario, args.seed, args.laps)
-    return {**summary("baseline", args.seed, args.laps, result.metrics, wall), **terrain_keys}
+        table = trace_table(
+            args.controller, args.seed, out["result"], out.get("step_times_s"), out.get("learner")
+        )
+        write_parquet(args.trace, table)
+    for key in ("learner", "result", "step_times_s"):
+        out.pop(key, None)
+    return {**out, **terrain_keys}
+
+
+def _run_learner(args, scenario, learner_config) -> dict:
+    """``--controller ga``: the run, from ``--warm-start``'s knowledge if given (read and
+    checked before anything runs), its final state to ``--save-state``."""
+    from .experiment.learner_run import load_knowledge, run_learner, save_final_state
+
+    model = _model(args, scenario)
+    knowledge = None
+    if args.warm_start is not None:
+        try:
+            knowledge = load_knowledge(args.warm_start, scenario, learner_config, model)
+        except (ValueError, OSError) as error:
+            raise UsageError(f"argument --warm-start: {error}") from None
+    out = run_learner(
+        scenario,
+        args.seed,
+        args.laps,
+        config=learner_config,
+        model=model,
+        knowledge=knowledge,
+        evidence=args.warm_evidence,
+    )
+    out.update(
+        known_friction=bool(args.known_friction),
+        model=args.model,
+        learner_config=args.learner,
+        config=args.config,
+        warm_start=args.warm_start,
+        warm_evidence=bool(args.warm_evidence),
+        state_file=args.save_state,
+    )
+    if args.save_state is not None:
+        metadata = {
+            "command": "terralearn run",
+            **{k: out[k] for k in ("seed", "laps", "model", "learner_config", "warm_start")},
+            **_terrain_keys(scenario),
+        }
+        out["state_time_s"] = save_final_state(
+            args.save_state, out["learner"], scenario.traced_terrain(), out["result"], metadata
+        )
+    return out
 
 
 def _model(args, scenario):
@@ -270,7 +405,7 @@ def _model(args, scenario):
     return model.pinned(*(float(terrain.value(name)) for name in model().names))
 
 
-def _run_network(args, scenario) -> dict:
+def _run_network(args, scenario, config=None) -> dict:
     from .experiment.network_run import run_network, train_network
     from .learn import neural
 
@@ -281,7 +416,7 @@ def _run_network(args, scenario) -> dict:
             raise UsageError(f"argument --network: {error}") from None
         training = {"train_wall_s": 0.0, "train_seed": None}
     else:
-        comparator, training = train_network(scenario, args.train_seed)
+        comparator, training = train_network(scenario, args.train_seed, config)
         if args.save_network is not None:
             neural.save(args.save_network, comparator, {"train_seed": args.train_seed})
     out = run_network(scenario, args.seed, args.laps, comparator, training)
@@ -332,6 +467,7 @@ def _print_table(out: dict) -> None:
     width = max(len(r[0]) for r in rows)
     for name, value in rows:
         print(f"  {name:<{width}}  {value}")
+    _print_trace_file(out)
 
 
 def _print_learner(out: dict) -> None:
@@ -339,7 +475,11 @@ def _print_learner(out: dict) -> None:
         f"terralearn run: controller=ga seed={out['seed']} {_terrain_text(out)}"
         f" model={out['model']}"
         + (" (friction given to the learner: --known-friction)" if out["known_friction"] else "")
+        + (f" learner={out['learner_config']}" if out["learner_config"] != "default" else "")
     )
+    if out["warm_start"] is not None:
+        carried = "model, gains and evidence" if out["warm_evidence"] else "model and gains"
+        print(f"  warm start: the {carried} saved in {out['warm_start']}")
     rows = [
         ("laps completed", f"{out['laps']} / {out['laps_target']}"),
         ("simulated time T_f [s]", f"{out['sim_time_s']:.1f}"),
@@ -360,6 +500,14 @@ def _print_learner(out: dict) -> None:
     for name, value in rows:
         print(f"  {name:<{width}}  {value}")
     print(out["equations"])
+    if out["state_file"] is not None:
+        print(f"wrote the learner state at t = {out['state_time_s']:.1f} s to {out['state_file']}")
+    _print_trace_file(out)
+
+
+def _print_trace_file(out: dict) -> None:
+    if out["trace_file"] is not None:
+        print(f"wrote the per-step trace to {out['trace_file']}")
 
 
 def _finite_or_none(value):
@@ -419,11 +567,7 @@ def _validate_sweep(args) -> None:
     if args.out is not None:
         if not args.out.endswith(".parquet"):
             raise UsageError(f"argument --out: must end in .parquet, got {args.out!r}")
-        folder = os.path.dirname(os.path.abspath(args.out))
-        if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
-            raise UsageError(f"argument --out: cannot write to {folder!r}")
-        if os.path.exists(args.out) and not args.force:
-            raise UsageError(f"argument --out: {args.out!r} exists (--force replaces it)")
+        _check_new_file("--out", args.out, args.force)
 
 
 def _sweep(args) -> int:
@@ -480,16 +624,11 @@ def _sweep(args) -> int:
         chunk=args.chunk,
     )
     if args.out is not None:
-        import io
-
         import pyarrow as pa
-        import pyarrow.parquet as pq
 
-        from ._io import atomic_write
+        from .experiment.traces import write_parquet
 
-        buffer = io.BytesIO()
-        pq.write_table(pa.Table.from_pylist(rows), buffer)
-        atomic_write(args.out, buffer.getvalue())
+        write_parquet(args.out, pa.Table.from_pylist(rows))
     info = {
         "controller": args.controller,
         "config": args.config,

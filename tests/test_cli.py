@@ -37,6 +37,16 @@ def _run(*args):
         (["--controller", "baseline", "--model", "viscous-coulomb"], "--model"),
         # the paper's structure cannot be pinned to a terrain whose two parts differ
         (["--controller", "ga", "--known-friction", "--c-w", "3"], "--c-w"),
+        # learner settings, warm starts and saved states
+        (["--controller", "nn", "--learner", "paper"], "--learner"),
+        (["--controller", "ga", "--learner", "table3"], "--learner"),
+        (["--controller", "baseline", "--warm-start", "pyproject.toml"], "--warm-start"),
+        (["--controller", "ga", "--warm-start", "/nonexistent/day1.npz"], "--warm-start"),
+        (["--controller", "ga", "--warm-start", "pyproject.toml"], "--warm-start"),
+        (["--controller", "ga", "--warm-evidence"], "--warm-evidence"),
+        (["--controller", "baseline", "--save-state", "day1.npz"], "--save-state"),
+        (["--controller", "ga", "--save-state", "/nonexistent/dir/day1.npz"], "--save-state"),
+        (["--controller", "ga", "--save-state", "pyproject.toml"], "--save-state"),
     ],
 )
 def test_bad_input_is_one_line_exit_2(args, name):
@@ -94,24 +104,50 @@ def test_runs_on_two_terrains_are_one_program():
     assert hlo(paper.traced_terrain(), one) == hlo(icy.traced_terrain(), other)
 
 
-def test_run_json_keys():
-    proc = _run("run", "--controller", "baseline", "--laps", "1", "--seed", "2", "--json")
+def test_run_json_keys(tmp_path):
+    import pyarrow.parquet as pq
+
+    trace = tmp_path / "baseline.parquet"
+    args = ("--controller", "baseline", "--laps", "1", "--seed", "2", "--trace", str(trace))
+    proc = _run("run", *args, "--json")
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     for key in ("controller", "seed", "laps", "sim_time_s", "J_r", "J_v", "J_tot", "wall_s"):
         assert key in out
     assert out["controller"] == "baseline" and out["seed"] == 2 and out["laps"] == 1
     assert out["J_tot"] == pytest.approx(out["J_r"] + out["J_v"], rel=1e-6)
+    # the trace: one row per counted period, and Eq. 13 summed from it is the run's J
+    table = pq.read_table(trace).to_pydict()
+    dt = 0.2
+    assert len(table["time"]) * dt == pytest.approx(out["sim_time_s"])
+    assert np.diff(table["time"]) == pytest.approx(dt, rel=1e-4)  # float32 times
+    assert np.sum(np.abs(table["distance"])) * dt == pytest.approx(out["J_r"], rel=1e-4)
+    assert np.sum(np.abs(table["speed_error"])) * dt == pytest.approx(out["J_v"], rel=1e-4)
+    assert set(table["acted"]) == {0} and np.all(np.isnan(table["step_compute_ms"]))
+    assert out["trace_file"] == str(trace)
+    again = _run("run", *args)  # an existing trace is kept unless --force
+    assert again.returncode == 2 and "--trace" in again.stderr
+    assert pq.read_table(trace).num_rows == len(table["time"])
 
 
-def test_run_ga_json_keys(shared_program):
-    # on the icy drive's terrain: with the values traced, the command's closed loop and its
-    # online step are the programs of tests/learn/test_learner.py's icy drive
-    args = ("--controller", "ga", "--laps", "1", "--slope", "20", "--mu-s", "3", "--mu-w", "0.6")
+ICY = ("--controller", "ga", "--laps", "1", "--slope", "20", "--mu-s", "3", "--mu-w", "0.6")
+
+
+@pytest.fixture(scope="module")
+def icy_day_one(shared_program, tmp_path_factory):
+    """``terralearn run --controller ga`` on the icy drive's terrain, its final state saved:
+    with the values traced, the command's closed loop and its online step are the programs
+    of tests/learn/test_learner.py's icy drive. ``(out, state file)``."""
+    folder = tmp_path_factory.mktemp("day1")
+    path, trace = folder / "day1.npz", folder / "day1.parquet"
     with shared_program("icy"), shared_program("icy-step"):
-        proc = _run("run", *args, "--json")
+        proc = _run("run", *ICY, "--save-state", str(path), "--trace", str(trace), "--json")
     assert proc.returncode == 0, proc.stderr
-    out = json.loads(proc.stdout)
+    return json.loads(proc.stdout), path, trace
+
+
+def test_run_ga_json_keys(icy_day_one):
+    out, _, _ = icy_day_one
     for key in (
         "mu_s_hat",
         "mu_w_hat",
@@ -130,6 +166,83 @@ def test_run_ga_json_keys(shared_program):
     assert len(out["mu_w_ci"]) == 2 and out["mu_w_ci"][0] <= out["mu_w_hat"] <= out["mu_w_ci"][1]
     assert len(out["K"]) == 2 and len(out["K"][0]) == 3
     assert out["step_ms_p50"] > 0 and out["laps"] == 1
+
+
+def test_run_ga_trace_holds_what_the_run_reports(icy_day_one):
+    import pyarrow.parquet as pq
+
+    out, _, path = icy_day_one
+    table = pq.read_table(path).to_pydict()
+    acted = np.asarray(table["acted"])
+    assert table["time"][int(np.argmax(acted == 1))] == pytest.approx(out["switch_time_s"])
+    assert np.mean(acted == 1) == pytest.approx(out["learned_fraction"])
+    for name in ("mu_s", "mu_w"):  # the last row's estimates are the run's
+        assert table[f"{name}_hat"][-1] == pytest.approx(out[f"{name}_hat"], rel=1e-6)
+        assert [table[f"{name}_low"][-1], table[f"{name}_high"][-1]] == pytest.approx(
+            out[f"{name}_ci"], rel=1e-6
+        )
+        assert table[f"{name}_identifiable"][-1] == out[f"{name}_identifiable"]
+    K = [table[f"K_{r}{c}"][-1] for r in range(2) for c in range(3)]
+    assert K == pytest.approx(np.ravel(out["K"]), rel=1e-6)
+    # the online step times of the replay, one per period
+    assert np.median(table["step_compute_ms"]) == pytest.approx(out["step_ms_p50"], rel=0.05)
+
+
+def test_run_ga_saves_its_state_and_a_warm_start_from_it_takes_over_sooner(
+    icy_day_one, shared_program, tmp_path
+):
+    from terralearn.learn import checkpoint
+
+    out, day_one, _ = icy_day_one
+    header = checkpoint.read_header(day_one)
+    assert out["state_file"] == str(day_one) and header["time"] == out["state_time_s"]
+    assert out["state_time_s"] == pytest.approx(out["sim_time_s"])  # the run's last step
+    # the file says what the run reported (the state is the one after the step that
+    # completed the lap, one period after the last counted step the report reads)
+    for name in ("mu_s", "mu_w"):
+        saved = header["coefficients"][name]
+        assert saved["value"] == pytest.approx(out[f"{name}_hat"], rel=1e-3)
+        assert saved["ci95"] == pytest.approx(out[f"{name}_ci"], rel=1e-3)
+        assert saved["identifiable"] == out[f"{name}_identifiable"]
+    assert np.ravel(header["gains"]["K"]) == pytest.approx(np.ravel(out["K"]), rel=1e-3)
+    assert header["metadata"]["seed"] == 0 and header["metadata"]["mu_w"] == 0.6
+    # day two, another seed, the learned policy allowed to act from the start (a traced
+    # setting: the cold run is the icy drive's program again)
+    import pyarrow.parquet as pq
+
+    config = tmp_path / "day2.toml"
+    config.write_text("[learner]\nmin_learning_time = 0.0\n")
+    runs = {}
+    for name, extra in (("cold", ()), ("warm", ("--warm-start", str(day_one)))):
+        trace = tmp_path / f"{name}.parquet"
+        day_two = (*ICY, "--seed", "1", "--config", str(config), "--trace", str(trace))
+        with shared_program("icy"), shared_program("icy-step"):
+            proc = _run("run", *day_two, *extra, "--json")
+        assert proc.returncode == 0, proc.stderr
+        runs[name] = json.loads(proc.stdout), pq.read_table(trace).to_pydict()
+    (cold, cold_trace), (warm, warm_trace) = runs["cold"], runs["warm"]
+    assert warm["warm_start"] == str(day_one) and not warm["warm_evidence"]
+    assert cold["warm_start"] is None
+    # from the saved knowledge, mu_w is the icy ground's from the first period on (the cold
+    # start begins from a uniform draw over [0, 20]); its intervals rest on this drive's
+    # data alone, so it is not yet reported identifiable
+    first = slice(0, 50)  # 10 s
+    warm_error = np.abs(np.asarray(warm_trace["mu_w_hat"][first]) / 0.6 - 1.0)
+    assert np.all(warm_error < 0.05)
+    assert abs(cold_trace["mu_w_hat"][0] / 0.6 - 1.0) > 0.05
+    assert not warm_trace["mu_w_identifiable"][0]
+    # the saved state is the rover's: its OnlineLearner reads it as a warm start
+    import argparse
+
+    from terralearn import cli
+    from terralearn.learn import Learner, LearnerConfig, OnlineLearner
+
+    scenario = cli._scenario(argparse.Namespace(slope=20.0, mu_s=3.0, mu_w=0.6)).traced_terrain()
+    rover = OnlineLearner(
+        learner=Learner.for_scenario(scenario, LearnerConfig()), scenario=scenario
+    )
+    best = rover.warm_started(day_one).learner.prior.dynamics.best  # the icy ground's mu_w
+    assert abs(float(best[1]) / 0.6 - 1.0) < 0.05
 
 
 def test_nn_trains_saves_and_reloads_the_same_network(tmp_path):
@@ -299,3 +412,33 @@ def test_sweep_of_the_separated_friction_model():
     assert "| slope | mu_s | mu_w | c_w |" in table
     assert "mu_s, mu_w, c_s, c_w: truth in the final 95% interval" in table
     assert table.count("| 30 | 5 | 1 | 3 |") == 1
+
+
+@pytest.mark.parametrize(
+    "text, args, key",
+    [
+        ("[learner]\nwindw = 3\n", ("--controller", "ga"), "learner.windw"),
+        ("[scenario]\nslope_deg = 75.0\n", (), "scenario.slope_deg"),
+        ("[learner]\nwindow = 30\n", ("--controller", "ga", "--learner", "paper"), "--learner"),
+    ],
+)
+def test_run_config_errors_name_the_key_and_write_nothing(tmp_path, capsys, text, args, key):
+    # the command's entry point in this process: the package's types are loaded already
+    import signal
+
+    from terralearn import cli
+
+    config = tmp_path / "bad.toml"
+    config.write_text(text)
+    state, trace = tmp_path / "state.npz", tmp_path / "trace.parquet"
+    saving = ("--save-state", str(state)) if "ga" in args else ()
+    handler = signal.getsignal(signal.SIGTERM)  # main() handles a kill as Ctrl-C
+    try:
+        code = cli.main(["run", *args, "--config", str(config), "--trace", str(trace), *saving])
+    finally:
+        signal.signal(signal.SIGTERM, handler)
+    captured = capsys.readouterr()
+    assert code == 2 and captured.out == ""
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and key in lines[0] and lines[0].startswith("terralearn run: error: ")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.toml"]

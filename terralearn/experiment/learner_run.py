@@ -61,10 +61,15 @@ def run_learner(
     config: LearnerConfig | None = None,
     time_online=True,
     model=None,
+    knowledge=None,
+    evidence: bool = False,
 ) -> dict:
     """Run the GA learner on ``scenario``; returns the summary (see ``terralearn run``),
     plus ``"result"`` (the batch :class:`RunResult`) and ``"learner"``. ``model`` is the
     dynamics model structure (default :class:`~terralearn.learn.FrictionModel`).
+    ``knowledge``: a learner state of an earlier drive to start from
+    (:meth:`Learner.warm_started`, with ``evidence``; :func:`load_knowledge` reads one
+    from a file).
 
     The terrain's values and the learner's float settings are traced
     (:meth:`Scenario.traced_terrain`, :meth:`LearnerConfig.traced`): a run on another
@@ -72,6 +77,8 @@ def run_learner(
     config = (config or LearnerConfig()).traced()
     traced = scenario.traced_terrain()
     learner = Learner.for_scenario(traced, config, model=model)
+    if knowledge is not None:
+        learner = learner.warm_started(knowledge, evidence)
     result, wall = timed_simulate(traced, learner, seed, laps)
     # the convergence times against the true values as given, not their float32 roundings
     out = learner_summary(learner, scenario, result, seed, laps, wall)
@@ -80,6 +87,27 @@ def run_learner(
     out["result"] = result
     out["learner"] = learner
     return out
+
+
+def save_final_state(path, learner: Learner, scenario: Scenario, result, metadata=None) -> float:
+    """Write the end of a batch run (the estimator's and the learner's final states) to
+    ``path`` as :meth:`OnlineLearner.save` does: the file a rover's
+    :meth:`OnlineLearner.warm_started` or :meth:`OnlineLearner.restore` reads, and
+    :func:`load_knowledge`. Returns the time of the state [s] (the last recorded step's)."""
+    time = float(np.max(np.asarray(result.trace.time)))
+    state = (result.estimator_state, result.controller_state)
+    OnlineLearner(learner=learner, scenario=scenario).save(path, state, time, metadata)
+    return time
+
+
+def load_knowledge(path, scenario: Scenario, config: LearnerConfig | None = None, model=None):
+    """The learner state saved in ``path`` (by :func:`save_final_state` or a rover's
+    :meth:`OnlineLearner.save`), for :func:`run_learner`'s ``knowledge``; ``ValueError``
+    naming the file where it is not a state of the learner that ``config`` and ``model``
+    make (:func:`terralearn.learn.checkpoint.load`)."""
+    learner = Learner.for_scenario(scenario, config or LearnerConfig(), model=model)
+    state, _ = OnlineLearner(learner=learner, scenario=scenario).restore(path)
+    return state[1]
 
 
 def true_coefficients(terrain, names):

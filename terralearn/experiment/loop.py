@@ -110,12 +110,13 @@ def closed_loop(
     laps: int | Array,
     steps: int,
     observe_slope=None,
-) -> tuple[Trace, object]:
+) -> tuple[Trace, object, sensing.EstimatorState]:
     """Run the closed loop for ``steps`` control periods (static) from ``scenario.start``.
 
     ``laps`` may be traced. ``observe_slope`` [rad] is the slope controllers are told
-    (default: the true base slope). Returns the :class:`Trace` and the final controller
-    state. Jit and vmap over ``key`` and over the scenario's leaves.
+    (default: the true base slope). Returns the :class:`Trace`, the final controller
+    state and the final estimator state (after the last recorded step, at
+    ``max(trace.time)``). Jit and vmap over ``key`` and over the scenario's leaves.
     """
     physics = scenario.physics
     track = scenario.track
@@ -210,4 +211,4 @@ def closed_loop(
 
     loop0 = (jnp.zeros((), jnp.int32), carry0, buffers, jnp.zeros((), bool))
     _, final, trace, _ = jax.lax.while_loop(cond, loop_body, loop0)
-    return trace, final.controller
+    return trace, final.controller, final.estimator

@@ -39,6 +39,7 @@ from .config import ExperimentConfig
 from .learner_run import learner_online_summary, learner_summary, online_step_timer
 from .network_run import network_summary, train_network
 from .run import baseline_controller, summary
+from .traces import trace_table
 
 CONTROLLERS = ("baseline", "ga", "nn")
 _PACKAGES = (
@@ -110,48 +111,6 @@ def machine() -> dict:
     }
 
 
-def _trace_table(controller: str, seed: int, result, step_times, learner=None) -> pa.Table:
-    trace = result.trace
-    n = int(np.sum(np.asarray(trace.active)))
-    column = {
-        "controller": [controller] * n,
-        "seed": np.full(n, seed, np.int32),
-        "step": np.arange(n, dtype=np.int32),
-        "time": np.asarray(trace.time[:n]),
-    }
-    for i, name in enumerate(("x", "y", "vx", "vy", "psi", "omega")):
-        column[name] = np.asarray(trace.truth[:n, i])
-        column[f"{name}_est"] = np.asarray(trace.estimate[:n, i])
-    for i, name in enumerate(("x_meas", "y_meas", "psi_meas")):
-        column[name] = np.asarray(trace.measurement[:n, i])
-    column["x_ref"] = np.asarray(trace.reference[:n, 0])
-    column["y_ref"] = np.asarray(trace.reference[:n, 1])
-    column["steer"] = np.asarray(trace.action[:n, 0])
-    column["wheel_rate"] = np.asarray(trace.action[:n, 1])
-    column["distance"] = np.asarray(trace.distance[:n])
-    column["speed_error"] = np.asarray(trace.speed_error[:n])
-    column["acted"] = np.asarray(trace.acted[:n], np.int32)
-    column["travelled"] = np.asarray(trace.travelled[:n])
-    column["step_compute_ms"] = np.asarray(step_times[:n]) * 1e3
-    if learner is not None:
-        est = trace.controller.estimates
-        for i, name in enumerate(learner.model.names):
-            column[f"{name}_hat"] = np.asarray(est.value[:n, i])
-            column[f"{name}_low"] = np.asarray(est.low[:n, i])
-            column[f"{name}_high"] = np.asarray(est.high[:n, i])
-            column[f"{name}_identifiable"] = np.asarray(est.identifiable[:n, i])
-        gains = np.asarray(jax.vmap(learner.policy.gains)(trace.controller.acting_gains[:n]))
-        for r in range(gains.shape[1]):
-            for c in range(gains.shape[2]):
-                column[f"K_{r}{c}"] = gains[:, r, c]
-        # who the compare rule of docs/learner.md section 6 favoured, and why
-        column["tracking_learned_pred"] = np.asarray(trace.controller.learned_tracking[:n])
-        column["tracking_baseline_pred"] = np.asarray(trace.controller.baseline_tracking[:n])
-        # the stall fallback of the same section holds the baseline in control
-        column["stalled"] = np.asarray(trace.controller.stalled[:n])
-    return pa.table(column)
-
-
 def _batch(scenario, controller, seeds, laps):
     """All seeds as one compiled batch (:func:`~terralearn.experiment.batch.sweep` of one
     terrain, traces kept); the results and the wall time per run [s]."""
@@ -208,7 +167,7 @@ def run_experiment(config: ExperimentConfig, work: Path, progress=None) -> list[
             out["step_ms_p50"] = float(np.median(times) * 1e3)
             out["step_ms_p99"] = float(np.percentile(times, 99) * 1e3)
             out["compute_total_s"] = float(np.sum(times[:n]))
-            tables.append(_trace_table(name, seed, result, times, learner))
+            tables.append(trace_table(name, seed, result, times, learner))
             runs.append(out)
             tick(f"{name} seed {seed}")
         pq.write_table(pa.concat_tables(tables), work / "traces" / f"{name}.parquet")

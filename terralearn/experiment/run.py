@@ -16,11 +16,15 @@ from .metrics import Metrics, compute_metrics
 
 
 class RunResult(eqx.Module):
-    """A run's trace, its Eq. 13 metrics and the controller's final state."""
+    """A run's trace, its Eq. 13 metrics, and the controller's and the estimator's final
+    states (after the last recorded step, at ``max(trace.time)``: with the controller's, the
+    state :meth:`~terralearn.learn.OnlineLearner.save` writes, see
+    :func:`~terralearn.experiment.learner_run.save_final_state`)."""
 
     trace: Trace
     metrics: Metrics
     controller_state: object = None
+    estimator_state: object = None
 
 
 def default_steps(scenario: Scenario, laps: int, time_factor: float = 4.0) -> int:
@@ -34,9 +38,11 @@ def default_steps(scenario: Scenario, laps: int, time_factor: float = 4.0) -> in
 @eqx.filter_jit
 def simulate(scenario: Scenario, controller, key, laps, steps: int, t_c=0.0) -> RunResult:
     """Closed loop and Eq. 13 metrics; ``steps`` is static, everything else traced."""
-    trace, final = closed_loop(scenario, controller, key, laps, steps)
+    trace, final, estimator = closed_loop(scenario, controller, key, laps, steps)
     metrics = compute_metrics(trace, scenario.dt, scenario.track, t_c)
-    return RunResult(trace=trace, metrics=metrics, controller_state=final)
+    return RunResult(
+        trace=trace, metrics=metrics, controller_state=final, estimator_state=estimator
+    )
 
 
 def summary(controller: str, seed: int, laps: int, metrics: Metrics, wall_s: float) -> dict:

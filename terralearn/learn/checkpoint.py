@@ -107,6 +107,8 @@ def save(path: str | Path, online, state, time, metadata: dict | None = None) ->
 def read_header(path: str | Path) -> dict:
     """The JSON header of a saved learner state; ``ValueError`` naming the file if it is not
     one."""
+    if Path(path).is_file() and not zipfile.is_zipfile(path):
+        raise ValueError(f"{path}: not a terralearn learner state (not a whole .npz archive)")
     try:
         with np.load(path, allow_pickle=False) as archive:
             header = json.loads(archive["header"].tobytes())

@@ -304,7 +304,7 @@ def _explore(scenario: Scenario, config: NetworkConfig, key: Key, episodes: int,
     def episode(key):
         key_start, key_run = jax.random.split(key)
         world = eqx.tree_at(lambda s: s.start, scenario, _random_start(key_start, scenario, config))
-        trace, _ = closed_loop(world, walk, key_run, jnp.inf, steps)
+        trace, _, _ = closed_loop(world, walk, key_run, jnp.inf, steps)
         return trace.controller.features, trace.action, trace.truth
 
     return jax.vmap(episode)(jax.random.split(key, episodes))
