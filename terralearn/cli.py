@@ -1,4 +1,4 @@
-"""Command line: ``terralearn run``, ``sweep``, ``reproduce``, ``report``.
+"""Command line: ``terralearn run``, ``sweep``, ``reproduce``, ``report``, ``show``.
 
 Bad input gets one line on stderr naming the argument, exit status 2, no traceback.
 """
@@ -184,6 +184,13 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--force", action="store_true", help="replace an existing --out")
     report = sub.add_parser("report", help="remake tables and figures from a run directory")
     report.add_argument("dir", help="a directory written by terralearn reproduce")
+    show = sub.add_parser(
+        "show", help="print what a saved learner state had learned (the model and gains)"
+    )
+    show.add_argument(
+        "file", help="a learner state (terralearn run --save-state, OnlineLearner.save)"
+    )
+    show.add_argument("--json", action="store_true", help="print its header as one JSON object")
     nn = run.add_argument_group("neural-network comparator (--controller nn)")
     nn.add_argument("--network", metavar="FILE", help="load trained networks instead of training")
     nn.add_argument("--save-network", metavar="FILE", help="save the trained networks to FILE")
@@ -786,6 +793,24 @@ def _report(args) -> int:
     return 0
 
 
+def _show(args) -> int:
+    if not os.path.isfile(args.file):
+        raise UsageError(f"argument file: no such file {args.file!r}")
+    from .learn import checkpoint
+
+    try:
+        header = checkpoint.read_header(args.file)
+        text = None if args.json else checkpoint.describe(header)
+    except (ValueError, KeyError, TypeError) as error:
+        raise UsageError(f"argument file: {error}") from None
+    if args.json:
+        shown = {k: v for k, v in header.items() if k not in ("layout", "key_impls")}
+        print(json.dumps(shown, allow_nan=False))
+    else:
+        print(f"{args.file}: {text}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     import signal
 
@@ -799,6 +824,8 @@ def main(argv: list[str] | None = None) -> int:
             return _reproduce(args, raw)
         if args.command == "report":
             return _report(args)
+        if args.command == "show":
+            return _show(args)
         if args.command == "sweep":
             return _sweep(args)
         if args.command == "run":

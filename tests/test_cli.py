@@ -188,6 +188,32 @@ def test_run_ga_trace_holds_what_the_run_reports(icy_day_one):
     assert np.median(table["step_compute_ms"]) == pytest.approx(out["step_ms_p50"], rel=0.05)
 
 
+def test_show_prints_what_a_saved_state_had_learned(icy_day_one):
+    from terralearn.learn import checkpoint
+
+    _, path, _ = icy_day_one
+    header = checkpoint.read_header(path)
+    proc = _run("show", str(path), "--json")
+    assert proc.returncode == 0, proc.stderr
+    shown = json.loads(proc.stdout)
+    assert shown == {k: v for k, v in header.items() if k not in ("layout", "key_impls")}
+    proc = _run("show", str(path))
+    assert proc.returncode == 0, proc.stderr
+    text = proc.stdout
+    mu_w = header["coefficients"]["mu_w"]
+    assert f"F_longitudinal = -{mu_w['value']:.4g} (dV + F_N sign dV)" in text
+    assert f"mu_w = {mu_w['value']:.4g}, 95% CI [{mu_w['ci95'][0]:.4g}," in text
+    assert f"t = {header['time']:.1f} s" in text and "omega_w [rad/s]" in text
+    # a model structure terralearn does not ship: its coefficients as a table, with units
+    other = {**header, "model": "RutModel"}
+    text = checkpoint.describe(other)
+    assert "F_longitudinal" not in text and f"mu_w = {mu_w['value']} [N s/m | -]" in text
+    for bad, message in ((str(path) + ".missing", "no such file"), ("pyproject.toml", "not a")):
+        proc = _run("show", bad)
+        assert proc.returncode == 2 and message in proc.stderr
+        assert proc.stderr.startswith("terralearn show: error: argument file: ")
+
+
 def test_run_ga_saves_its_state_and_a_warm_start_from_it_takes_over_sooner(
     icy_day_one, shared_program, tmp_path
 ):

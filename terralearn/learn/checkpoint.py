@@ -117,6 +117,44 @@ def read_header(path: str | Path) -> dict:
     return checked_header(path, header, FORMAT, VERSION, "terralearn learner state")
 
 
+def describe(header: dict) -> str:
+    """A saved state's learned physics as text, from its header alone
+    (:func:`read_header`): the model's equations with intervals and identifiability (for
+    the model structures terralearn ships; a table of the coefficients with their units for
+    any other), the gain matrix, the time and the saver's metadata."""
+    from . import models
+    from .policies import gain_table
+
+    coefficients = header["coefficients"]
+    entries = [coefficients[name] for name in header["names"]]
+    model = getattr(models, header["model"], None)
+    known = model is not None and tuple(model().names) == tuple(header["names"])
+    learned = all(e["value"] is not None and None not in e["ci95"] for e in entries)
+    lines = [f"learner state after the step at t = {header['time']:.1f} s ({header['model']})"]
+    if known and learned:
+        lines.append(
+            model().equations(
+                [e["value"] for e in entries],
+                [e["ci95"][0] for e in entries],
+                [e["ci95"][1] for e in entries],
+                [e["identifiable"] for e in entries],
+            )
+        )
+    else:
+        width = max(len(name) for name in header["names"])
+        for name, e in zip(header["names"], entries, strict=True):
+            flag = "" if e["identifiable"] else "  [not identifiable from this drive]"
+            low, high = e["ci95"]
+            lines.append(
+                f"  {name:<{width}} = {e['value']} {e['unit']}, 95% CI [{low}, {high}]{flag}"
+            )
+    gains = header["gains"]
+    lines.append(gain_table(gains["rows"], gains["columns"], gains["K"]))
+    if header["metadata"]:
+        lines.append("saved with: " + json.dumps(header["metadata"]))
+    return "\n".join(lines)
+
+
 def load(path: str | Path, online):
     """``(state, time, header)`` from a file written by :func:`save`, for ``online``: the
     state to pass to its next ``step``, at ``time`` plus one control period.

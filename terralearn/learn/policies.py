@@ -25,6 +25,18 @@ from ..control import Observation
 _PAPER_FEATURES = ("alpha [rad]", "dV [m/s]", "delta [rad]")
 
 
+def gain_table(rows, columns, K) -> str:
+    """The gain matrix ``K`` with its named rows (actions) and columns (features), as text
+    (``None`` entries, gains not yet learned, print as ``nan``)."""
+    width = max(len(c) for c in columns) + 2
+    head = " " * 18 + "".join(f"{c:>{width}}" for c in columns)
+    lines = ["Learned gain policy a = K x (Eq. 16):", head]
+    for name, row in zip(rows, K, strict=True):
+        values = (float("nan") if v is None else float(v) for v in row)
+        lines.append(f"  {name:<16}" + "".join(f"{v:>{width}.4g}" for v in values))
+    return "\n".join(lines)
+
+
 class GainPolicy(eqx.Module):
     """``a = K x`` with ``x = [alpha, dV, delta]`` and ``K = reshape(theta_K, (2, 3))``.
 
@@ -56,12 +68,7 @@ class GainPolicy(eqx.Module):
 
     def equations(self, theta) -> str:
         K = [[float(v) for v in row] for row in self.gains(theta)]
-        width = max(len(c) for c in self.columns) + 2
-        head = " " * 18 + "".join(f"{c:>{width}}" for c in self.columns)
-        lines = ["Learned gain policy a = K x (Eq. 16):", head]
-        for name, row in zip(self.rows, K, strict=True):
-            lines.append(f"  {name:<16}" + "".join(f"{v:>{width}.4g}" for v in row))
-        return "\n".join(lines)
+        return gain_table(self.rows, self.columns, K)
 
 
 class SlopeFramePolicy(GainPolicy):
