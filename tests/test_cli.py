@@ -214,12 +214,10 @@ def test_show_prints_what_a_saved_state_had_learned(icy_day_one):
         assert proc.stderr.startswith("terralearn show: error: argument file: ")
 
 
-def test_run_ga_saves_its_state_and_a_warm_start_from_it_takes_over_sooner(
-    icy_day_one, shared_program, tmp_path
-):
+def test_run_ga_saves_its_state_and_a_rover_starts_from_it(icy_day_one, shared_program):
     from terralearn.learn import checkpoint
 
-    out, day_one, _ = icy_day_one
+    out, day_one, day_one_trace = icy_day_one
     header = checkpoint.read_header(day_one)
     assert out["state_file"] == str(day_one) and header["time"] == out["state_time_s"]
     assert out["state_time_s"] == pytest.approx(out["sim_time_s"])  # the run's last step
@@ -232,43 +230,77 @@ def test_run_ga_saves_its_state_and_a_warm_start_from_it_takes_over_sooner(
         assert saved["identifiable"] == out[f"{name}_identifiable"]
     assert np.ravel(header["gains"]["K"]) == pytest.approx(np.ravel(out["K"]), rel=1e-3)
     assert header["metadata"]["seed"] == 0 and header["metadata"]["mu_w"] == 0.6
-    # day two, another seed, the learned policy allowed to act from the start (a traced
-    # setting: the cold run is the icy drive's program again)
+    # the next day, as a rover: its OnlineLearner starts from the command's file (its step
+    # is the icy drive's program: the knowledge enters through init alone), on day one's
+    # measurements. mu_w is the icy ground's from the first period on, where day one's
+    # cold start began from a uniform draw over [0, 20]; the intervals rest on the new
+    # drive's data alone, so it is not yet reported identifiable
+    import jax
     import pyarrow.parquet as pq
 
-    config = tmp_path / "day2.toml"
-    config.write_text("[learner]\nmin_learning_time = 0.0\n")
-    runs = {}
-    for name, extra in (("cold", ()), ("warm", ("--warm-start", str(day_one)))):
-        trace = tmp_path / f"{name}.parquet"
-        day_two = (*ICY, "--seed", "1", "--config", str(config), "--trace", str(trace))
-        with shared_program("icy"), shared_program("icy-step"):
-            proc = _run("run", *day_two, *extra, "--json")
-        assert proc.returncode == 0, proc.stderr
-        runs[name] = json.loads(proc.stdout), pq.read_table(trace).to_pydict()
-    (cold, cold_trace), (warm, warm_trace) = runs["cold"], runs["warm"]
-    assert warm["warm_start"] == str(day_one) and not warm["warm_evidence"]
-    assert cold["warm_start"] is None
-    # from the saved knowledge, mu_w is the icy ground's from the first period on (the cold
-    # start begins from a uniform draw over [0, 20]); its intervals rest on this drive's
-    # data alone, so it is not yet reported identifiable
-    first = slice(0, 50)  # 10 s
-    warm_error = np.abs(np.asarray(warm_trace["mu_w_hat"][first]) / 0.6 - 1.0)
-    assert np.all(warm_error < 0.05)
-    assert abs(cold_trace["mu_w_hat"][0] / 0.6 - 1.0) > 0.05
-    assert not warm_trace["mu_w_identifiable"][0]
-    # the saved state is the rover's: its OnlineLearner reads it as a warm start
+    from terralearn.learn import Learner, LearnerConfig, OnlineLearner
+    from terralearn.scenario import Scenario
+
+    icy = Scenario.paper().replace(slope=np.radians(20.0), mu_s=3.0, mu_w=0.6).traced_terrain()
+    learner = Learner.for_scenario(icy, LearnerConfig().traced())
+    rover = OnlineLearner(learner=learner, scenario=icy).warm_started(day_one)
+    trace = pq.read_table(day_one_trace).to_pydict()
+    z = np.stack([trace[name] for name in ("x_meas", "y_meas", "psi_meas")], axis=1)
+    state = jax.jit(lambda key, z0: rover.init(key, z0))(jax.random.key(1), z[0])
+    with shared_program("icy-step"):
+        step = rover.compiled_step()
+        mu_w, identifiable = [], []
+        for k in range(50):  # 10 s
+            state, _, info = step(state, z[k], np.float32(k * 0.2))
+            mu_w.append(float(info.estimates.value[1]))
+            identifiable.append(bool(info.estimates.identifiable[1]))
+    assert np.all(np.abs(np.asarray(mu_w) / 0.6 - 1.0) < 0.05), mu_w
+    assert abs(trace["mu_w_hat"][0] / 0.6 - 1.0) > 0.05  # day one, cold
+    assert not identifiable[0]
+
+
+def test_run_ga_warm_start_reaches_the_learner_that_runs(icy_day_one, monkeypatch):
+    # `--warm-start` and `--warm-evidence` as far as the closed loop: the learner handed to
+    # it starts from the file's state (a whole warm run compiles a loop of its own, about a
+    # minute, so it is measured in the README rather than run here)
     import argparse
+    import signal
+
+    import jax
 
     from terralearn import cli
-    from terralearn.learn import Learner, LearnerConfig, OnlineLearner
+    from terralearn.experiment import learner_run
+    from terralearn.learn import Learner, LearnerConfig, OnlineLearner, checkpoint
 
-    scenario = cli._scenario(argparse.Namespace(slope=20.0, mu_s=3.0, mu_w=0.6)).traced_terrain()
-    rover = OnlineLearner(
-        learner=Learner.for_scenario(scenario, LearnerConfig()), scenario=scenario
-    )
-    best = rover.warm_started(day_one).learner.prior.dynamics.best  # the icy ground's mu_w
-    assert abs(float(best[1]) / 0.6 - 1.0) < 0.05
+    _, day_one, _ = icy_day_one
+
+    class Handed(Exception):
+        pass
+
+    def capture(scenario, learner, seed, laps):
+        raise Handed(learner)
+
+    monkeypatch.setattr(learner_run, "timed_simulate", capture)
+    icy = cli._scenario(argparse.Namespace(slope=20.0, mu_s=3.0, mu_w=0.6)).traced_terrain()
+    online = OnlineLearner(learner=Learner.for_scenario(icy, LearnerConfig()), scenario=icy)
+    saved = checkpoint.load(day_one, online)[0][1]
+    handler = signal.getsignal(signal.SIGTERM)  # main() handles a kill as Ctrl-C
+    for evidence in ((), ("--warm-evidence",)):
+        try:
+            with pytest.raises(Handed) as handed:
+                cli.main(["run", *ICY, "--warm-start", str(day_one), *evidence])
+        finally:
+            signal.signal(signal.SIGTERM, handler)
+        learner = handed.value.args[0]
+        assert learner.prior_evidence == bool(evidence)
+        for x, y in zip(jax.tree.leaves(learner.prior), jax.tree.leaves(saved), strict=True):
+            if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+                x, y = jax.random.key_data(x), jax.random.key_data(y)
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # a file of another layout is refused before anything runs
+    proc = _run("run", *ICY, "--learner", "paper", "--warm-start", str(day_one))
+    assert proc.returncode == 2 and "another learner layout" in proc.stderr
+    assert proc.stderr.startswith("terralearn run: error: argument --warm-start: ")
 
 
 def test_nn_trains_saves_and_reloads_the_same_network(tmp_path):
