@@ -171,6 +171,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="--controller ga: run the learner with each of these values of a scalar setting"
         " (repeatable: every combination), all in one compiled program",
     )
+    sw.add_argument(
+        "--warm-start",
+        metavar="FILE",
+        help="--controller ga: every learner run starts from what an earlier drive learned"
+        " (a state saved by terralearn run --save-state or OnlineLearner.save)",
+    )
+    sw.add_argument(
+        "--warm-evidence", action="store_true", help="--warm-start: carry the saved evidence too"
+    )
     sw.add_argument("--chunk", type=_integer, default=64, help="runs vmapped together (64)")
     sw.add_argument("--cores", type=_integer, help="CPU cores to use (default: all usable)")
     sw.add_argument("--out", metavar="FILE.parquet", help="write one row per run here")
@@ -230,16 +239,12 @@ def _validate_run(args) -> None:
     if args.controller != "ga":
         learner_flags = (
             ("--learner", args.learner != "default"),
-            ("--warm-start", args.warm_start is not None),
             ("--save-state", args.save_state is not None),
         )
         for flag, given in learner_flags:
             if given:
                 raise UsageError(f"argument {flag}: only with --controller ga")
-    if args.warm_evidence and args.warm_start is None:
-        raise UsageError("argument --warm-evidence: only with --warm-start")
-    if args.warm_start is not None and not os.path.isfile(args.warm_start):
-        raise UsageError(f"argument --warm-start: no such file {args.warm_start!r}")
+    _validate_warm_start(args)
     if args.trace is not None and not args.trace.endswith(".parquet"):
         raise UsageError(f"argument --trace: must end in .parquet, got {args.trace!r}")
     for flag, path in (("--save-state", args.save_state), ("--trace", args.trace)):
@@ -255,6 +260,28 @@ def _validate_run(args) -> None:
         raise UsageError(f"argument --network: no such file {args.network!r}")
     if args.save_network is not None:
         _check_writable("--save-network", args.save_network)
+
+
+def _validate_warm_start(args) -> None:
+    if args.warm_start is not None and args.controller != "ga":
+        raise UsageError("argument --warm-start: only with --controller ga")
+    if args.warm_evidence and args.warm_start is None:
+        raise UsageError("argument --warm-evidence: only with --warm-start")
+    if args.warm_start is not None and not os.path.isfile(args.warm_start):
+        raise UsageError(f"argument --warm-start: no such file {args.warm_start!r}")
+
+
+def _knowledge(args, scenario, learner_config, model):
+    """``--warm-start``'s learner state, read and checked against this learner's layout
+    before anything runs (``None`` without one)."""
+    if args.warm_start is None:
+        return None
+    from .experiment.learner_run import load_knowledge
+
+    try:
+        return load_knowledge(args.warm_start, scenario, learner_config, model)
+    except (ValueError, OSError) as error:
+        raise UsageError(f"argument --warm-start: {error}") from None
 
 
 def _check_writable(flag: str, path: str) -> None:
@@ -355,15 +382,10 @@ def _run(args) -> dict:
 def _run_learner(args, scenario, learner_config) -> dict:
     """``--controller ga``: the run, from ``--warm-start``'s knowledge if given (read and
     checked before anything runs), its final state to ``--save-state``."""
-    from .experiment.learner_run import load_knowledge, run_learner, save_final_state
+    from .experiment.learner_run import run_learner, save_final_state
 
     model = _model(args, scenario)
-    knowledge = None
-    if args.warm_start is not None:
-        try:
-            knowledge = load_knowledge(args.warm_start, scenario, learner_config, model)
-        except (ValueError, OSError) as error:
-            raise UsageError(f"argument --warm-start: {error}") from None
+    knowledge = _knowledge(args, scenario, learner_config, model)
     out = run_learner(
         scenario,
         args.seed,
@@ -555,6 +577,7 @@ def _validate_sweep(args) -> None:
         )
     if args.cores is not None and args.cores < 1:
         raise UsageError(f"argument --cores: must be >= 1, got {args.cores}")
+    _validate_warm_start(args)
     if args.vary:
         if args.controller != "ga":
             raise UsageError("argument --vary: varies the learner; needs --controller ga")
@@ -606,6 +629,8 @@ def _sweep(args) -> int:
             settings = experiment_config.learner_grid(learner, dict(args.vary))
         except experiment_config.ConfigError as error:
             raise UsageError(f"argument --vary: {error}") from None
+    model = _model(args, config.scenario)
+    knowledge = _knowledge(args, config.scenario, learner, model)
     _enable_compilation_cache()
     terrain = config.scenario.terrain  # float32 leaves: rounded back to what a user wrote
     terrains = terrain_grid(
@@ -627,7 +652,9 @@ def _sweep(args) -> int:
         scenario=config.scenario,
         baseline=config.baseline,
         settings=settings,
-        model=_model(args, config.scenario) if args.controller == "ga" else None,
+        model=model if args.controller == "ga" else None,
+        knowledge=knowledge,
+        evidence=args.warm_evidence,
         chunk=args.chunk,
     )
     if args.out is not None:
@@ -641,7 +668,9 @@ def _sweep(args) -> int:
         "config": args.config,
         "learner": args.learner,
         "model": args.model,
-        "coefficients": list(_model(args, config.scenario).names),
+        "coefficients": list(model.names),
+        "warm_start": args.warm_start,
+        "warm_evidence": bool(args.warm_evidence),
         "terrains": len(terrains),
         "settings": settings or [{}],
         "seeds": seeds,
@@ -674,6 +703,9 @@ def _print_sweep(info, terrains, rows, out) -> None:
         + f"{len(info['seeds'])} seed(s) x {info['laps']} lap(s), {info['devices']} device(s), "
         f"chunks of {info['chunk']}; after compilation: {walls}"
     )
+    if info["warm_start"] is not None:
+        carried = "model, gains and evidence" if info["warm_evidence"] else "model and gains"
+        print(f"every learner run warm-started from the {carried} saved in {info['warm_start']}")
     from .experiment.batch import terrain_value
 
     ga = info["controller"] == "ga"

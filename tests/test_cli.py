@@ -259,14 +259,21 @@ def test_run_ga_saves_its_state_and_a_rover_starts_from_it(icy_day_one, shared_p
     assert not identifiable[0]
 
 
+def _assert_same_state(a, b):
+    import jax
+
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            x, y = jax.random.key_data(x), jax.random.key_data(y)
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
 def test_run_ga_warm_start_reaches_the_learner_that_runs(icy_day_one, monkeypatch):
     # `--warm-start` and `--warm-evidence` as far as the closed loop: the learner handed to
     # it starts from the file's state (a whole warm run compiles a loop of its own, about a
     # minute, so it is measured in the README rather than run here)
     import argparse
     import signal
-
-    import jax
 
     from terralearn import cli
     from terralearn.experiment import learner_run
@@ -293,14 +300,30 @@ def test_run_ga_warm_start_reaches_the_learner_that_runs(icy_day_one, monkeypatc
             signal.signal(signal.SIGTERM, handler)
         learner = handed.value.args[0]
         assert learner.prior_evidence == bool(evidence)
-        for x, y in zip(jax.tree.leaves(learner.prior), jax.tree.leaves(saved), strict=True):
-            if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
-                x, y = jax.random.key_data(x), jax.random.key_data(y)
-            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        _assert_same_state(learner.prior, saved)
+    # and every learner run of a sweep (the batch's own compilation is the same story)
+    from terralearn.experiment import batch
+
+    def capture_sweep(scenarios, controllers, seeds, laps, **options):
+        if isinstance(controllers[0], Learner):
+            raise Handed(controllers)
+        return None, 0.0  # the baseline's batch, not used before the learner's
+
+    monkeypatch.setattr(batch, "sweep", capture_sweep)
+    monkeypatch.setattr(batch, "use_cpu_cores", lambda cores: 1)  # JAX has started here
+    grid = ["--slope", "20", "--mu-s", "3", "--mu-w", "0.6,1", "--seeds", "2", "--laps", "1"]
+    with pytest.raises(Handed) as handed:
+        cli.main(["sweep", *grid, "--warm-start", str(day_one), "--warm-evidence"])
+    signal.signal(signal.SIGTERM, handler)
+    learners = handed.value.args[0]
+    assert len(learners) == 2 and all(learner.prior_evidence for learner in learners)
+    for learner in learners:
+        _assert_same_state(learner.prior, saved)
     # a file of another layout is refused before anything runs
-    proc = _run("run", *ICY, "--learner", "paper", "--warm-start", str(day_one))
-    assert proc.returncode == 2 and "another learner layout" in proc.stderr
-    assert proc.stderr.startswith("terralearn run: error: argument --warm-start: ")
+    for command in ("run", "sweep"):
+        proc = _run(command, *ICY, "--learner", "paper", "--warm-start", str(day_one))
+        assert proc.returncode == 2 and "another learner layout" in proc.stderr
+        assert proc.stderr.startswith(f"terralearn {command}: error: argument --warm-start: ")
 
 
 def test_nn_trains_saves_and_reloads_the_same_network(tmp_path):
@@ -344,6 +367,10 @@ def test_nn_trains_saves_and_reloads_the_same_network(tmp_path):
         (["--c-s", "mud"], "--c-s"),
         (["--model", "polynomial"], "--model"),
         (["--controller", "baseline", "--model", "viscous-coulomb"], "--model"),
+        (["--controller", "baseline", "--warm-start", "pyproject.toml"], "--warm-start"),
+        (["--warm-start", "/nonexistent/day1.npz"], "--warm-start"),
+        (["--warm-start", "pyproject.toml"], "--warm-start"),
+        (["--warm-evidence"], "--warm-evidence"),
     ],
 )
 def test_bad_sweep_input_is_one_line_exit_2(args, name):

@@ -238,6 +238,8 @@ def campaign(
     baseline=None,
     settings: Sequence[dict] | None = None,
     model=None,
+    knowledge=None,
+    evidence: bool = False,
     **options,
 ):
     """``terralearn sweep``: the paper scenario on each terrain (``slope_deg``, ``mu_s``,
@@ -253,7 +255,9 @@ def campaign(
     compiled program (a setting that differs between runs is traced, one value per run),
     and each learner run's row names its setting (``setting``, its index, and the
     overridden values). ``model`` is the learner's dynamics model structure (default
-    :class:`~terralearn.learn.FrictionModel`).
+    :class:`~terralearn.learn.FrictionModel`). ``knowledge``: a learner state of an earlier
+    drive that every learner run starts from (:meth:`~terralearn.learn.Learner.warm_started`
+    with ``evidence``; :func:`~terralearn.experiment.learner_run.load_knowledge` reads one).
     Returns ``(rows, walls)``: one dict per run (terrain, seed, the metrics and, for the
     learner, its convergence times, final estimates and gains) and the wall time of each
     batch after compilation [s]. ``options`` go to :func:`sweep`."""
@@ -296,6 +300,8 @@ def campaign(
             )
             for t, v in pairs
         ]
+        if knowledge is not None:
+            learners = [learner.warm_started(knowledge, evidence) for learner in learners]
         names = learners[0].model.names
         learned, walls["ga"] = sweep(
             [scenarios[t] for t, _ in pairs],
