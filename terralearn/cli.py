@@ -608,19 +608,7 @@ def _sweep(args) -> int:
 
     cores = use_cpu_cores(args.cores)  # before anything starts JAX's CPU backend
     config = _load_config(args.config)
-    learner = config.learner
-    if args.learner == "paper":
-        import tomllib
-
-        from .learn import LearnerConfig
-
-        if args.config:
-            with open(args.config, "rb") as f:
-                if "learner" in tomllib.load(f):
-                    raise UsageError(
-                        "argument --learner: paper, but --config has a [learner] table"
-                    )
-        learner = LearnerConfig.paper()
+    learner = _learner_config(args, config)
     settings = None
     if args.vary:
         from .experiment import config as experiment_config
