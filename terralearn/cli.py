@@ -267,6 +267,11 @@ def _validate_warm_start(args) -> None:
         raise UsageError("argument --warm-start: only with --controller ga")
     if args.warm_evidence and args.warm_start is None:
         raise UsageError("argument --warm-evidence: only with --warm-start")
+    if args.warm_evidence and getattr(args, "known_friction", False):
+        raise UsageError(
+            "argument --warm-evidence: not with --known-friction (the run is given the"
+            " coefficients that evidence is of)"
+        )
     if args.warm_start is not None and not os.path.isfile(args.warm_start):
         raise UsageError(f"argument --warm-start: no such file {args.warm_start!r}")
 
@@ -458,7 +463,7 @@ def _terrain_keys(scenario) -> dict:
     (``c_s``, ``c_w`` equal to ``mu_s``, ``mu_w`` where tied, Eq. 21)."""
     terrain = scenario.terrain
     return {
-        "slope_deg": math.degrees(float(terrain.slope)),
+        "slope_deg": terrain.slope_deg,
         **{name: float(terrain.value(name)) for name in terrain.COEFFICIENTS},
     }
 
@@ -622,7 +627,7 @@ def _sweep(args) -> int:
     _enable_compilation_cache()
     terrain = config.scenario.terrain  # float32 leaves: rounded back to what a user wrote
     terrains = terrain_grid(
-        args.slope or [round(math.degrees(float(terrain.slope)), 4)],
+        args.slope or [round(terrain.slope_deg, 4)],
         args.mu_s or [round(float(terrain.mu_s), 6)],
         args.mu_w or [round(float(terrain.mu_w), 6)],
         *(

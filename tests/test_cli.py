@@ -44,6 +44,11 @@ def _run(*args):
         (["--controller", "ga", "--warm-start", "/nonexistent/day1.npz"], "--warm-start"),
         (["--controller", "ga", "--warm-start", "pyproject.toml"], "--warm-start"),
         (["--controller", "ga", "--warm-evidence"], "--warm-evidence"),
+        (
+            ["--controller", "ga", "--known-friction", "--warm-start", "pyproject.toml"]
+            + ["--warm-evidence"],
+            "--warm-evidence",
+        ),
         (["--controller", "baseline", "--save-state", "day1.npz"], "--save-state"),
         (["--controller", "ga", "--save-state", "/nonexistent/dir/day1.npz"], "--save-state"),
         (["--controller", "ga", "--save-state", "pyproject.toml"], "--save-state"),

@@ -134,6 +134,14 @@ class Terrain(eqx.Module):
     #: the coefficients a model may learn, by name (``value``)
     COEFFICIENTS = ("mu_s", "mu_w", "c_s", "c_w")
 
+    @property
+    def slope_deg(self) -> float:
+        """The base slope in degrees, to the digits its own precision holds (7 for a
+        float32 slope, 15 for a Python float): the radians' rounding is not a slope
+        (``degrees(radians(30.0))`` is ``29.999999999999996``)."""
+        digits = 7 if getattr(self.slope, "dtype", None) == jnp.float32 else 15
+        return float(f"{math.degrees(float(self.slope)):.{digits}g}")
+
     def value(self, name: str):
         """The base value of coefficient ``name`` (one of :attr:`COEFFICIENTS`), a viscous
         one tied to its Coulomb one where not set."""

@@ -59,7 +59,7 @@ class ExperimentConfig:
         return {
             "run": _plain(self.run),
             "scenario": {
-                "slope_deg": math.degrees(float(self.scenario.terrain.slope)),
+                "slope_deg": self.scenario.terrain.slope_deg,
                 "mu_s": float(self.scenario.terrain.mu_s),
                 "mu_w": float(self.scenario.terrain.mu_w),
                 **{

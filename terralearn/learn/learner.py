@@ -801,9 +801,12 @@ class Learner(eqx.Module):
             if name == "dynamics":
                 # the earlier drive's best among fresh uniform members: on the same ground it
                 # wins at once; on other ground the others search as in a cold start (the
-                # carried population had contracted around the old coefficients)
+                # carried population had contracted around the old coefficients); held to
+                # this model's bounds, which may differ from the earlier learner's (a
+                # pinned model of known friction, narrower bounds for a vehicle)
+                best = jnp.clip(old.best, self.model.lower, self.model.upper)
                 old = eqx.tree_at(
-                    lambda p: (p.members, p.best), new, (new.members.at[0].set(old.best), old.best)
+                    lambda p: (p.members, p.best), new, (new.members.at[0].set(best), best)
                 )
             carried.append(old)
         return eqx.tree_at(lambda s: [getattr(s, n) for n in names], fresh, carried)

@@ -93,3 +93,15 @@ def test_coefficients_by_name_and_bad_names():
         terrain.value("mu_x")
     with pytest.raises(ValueError, match="all must be > 0"):
         ViscousCoulombModel.pinned(5.0, 1.0, 0.0, 3.0)
+
+
+@pytest.mark.parametrize("degrees", [30.0, 20.0, 45.5, 0.1, 0.0])
+def test_slope_in_degrees_is_the_slope_set_not_its_radians_rounding(degrees):
+    # math.degrees(math.radians(30.0)) is 29.999999999999996, and a float32 slope (a
+    # config file's) 20 deg comes back as 19.999998 in float32 arithmetic: both print as
+    # the slope that was set
+    for slope in (math.radians(degrees), jnp.float32(math.radians(degrees))):
+        assert Terrain(slope=slope).slope_deg == degrees
+    # a Python float keeps 15 digits, a float32 the 7 it holds
+    assert Terrain(slope=math.radians(12.345678)).slope_deg == 12.345678
+    assert Terrain(slope=jnp.float32(math.radians(12.345678))).slope_deg == 12.34568

@@ -14,7 +14,7 @@ from terralearn import Scenario
 from terralearn.experiment import simulate
 from terralearn.experiment.learner_run import online_step_times
 from terralearn.experiment.run import default_steps
-from terralearn.learn import Learner, LearnerConfig, OnlineLearner
+from terralearn.learn import FrictionModel, Learner, LearnerConfig, OnlineLearner
 
 # the icy drive: `terralearn run --laps 1`'s step budget (four times the lap's 48 s), so that
 # the command's learner run on this terrain (tests/test_cli.py) is this module's program
@@ -248,6 +248,14 @@ def test_a_warm_start_carries_what_was_learned_and_starts_the_drive_afresh(icy_r
         same(getattr(warm_state, name), getattr(cold, name))
     assert np.isnan(float(warm_state.first_switch_time))
     same(jax.random.key_data(warm_state.key), jax.random.key_data(cold.key))
+    # a model of other bounds (here the known friction of another ground, pinned) takes the
+    # day's best held to its own bounds: no member starts outside them
+    pinned = FrictionModel.pinned(2.0, 0.3)
+    narrow = Learner.for_scenario(scenario, learner.config, model=pinned).warm_started(day_one)
+    narrow_state = narrow.init(jax.random.key(8), obs)
+    members = np.asarray(narrow_state.dynamics.members)
+    assert np.all(members >= np.asarray(pinned.lower)) and np.all(members <= np.asarray(pinned.upper))
+    assert float(narrow_state.dynamics.best[1]) == pytest.approx(0.3 * (1 + 1e-3))  # mu_w 0.6 held
     # knowledge of another layout is refused, naming the field
     other = Learner.for_scenario(scenario, LearnerConfig(control_size=16)).warm_started(day_one)
     with pytest.raises(ValueError, match="knowledge: its control"):
