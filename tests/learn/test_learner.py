@@ -254,7 +254,8 @@ def test_a_warm_start_carries_what_was_learned_and_starts_the_drive_afresh(icy_r
     narrow = Learner.for_scenario(scenario, learner.config, model=pinned).warm_started(day_one)
     narrow_state = narrow.init(jax.random.key(8), obs)
     members = np.asarray(narrow_state.dynamics.members)
-    assert np.all(members >= np.asarray(pinned.lower)) and np.all(members <= np.asarray(pinned.upper))
+    assert np.all(members >= np.asarray(pinned.lower))
+    assert np.all(members <= np.asarray(pinned.upper))
     assert float(narrow_state.dynamics.best[1]) == pytest.approx(0.3 * (1 + 1e-3))  # mu_w 0.6 held
     # knowledge of another layout is refused, naming the field
     other = Learner.for_scenario(scenario, LearnerConfig(control_size=16)).warm_started(day_one)
