@@ -924,8 +924,17 @@ class Learner(eqx.Module):
         )
 
     # ------------------------------------------------------------------ step
-    def step(self, state: LearnerState, observation: Observation, time):
-        """One control period; returns ``(state, action, info)``."""
+    def step(self, state: LearnerState, observation: Observation, time, applied=None):
+        """One control period; returns ``(state, action, info)``.
+
+        ``applied``: the action ``[phi, omega_w]`` the rover actually held over the period
+        that ends with this observation, where it may differ from the one this learner
+        returned at the previous step (a safety layer's override, a teleoperated stretch,
+        actuators of their own; within the vehicle's limits, to which it is clipped).
+        Both fitness functions propagate with the actions actually applied (Eqs. 3-4), so
+        the learner learns from what the rover did. ``None`` (the closed loop's): the
+        returned action, clipped to the limits; a non-finite entry keeps that one too.
+        """
         c = self.config
         ctx = self.context
         estimate = observation.state
@@ -952,6 +961,10 @@ class Learner(eqx.Module):
         )
         transition_valid = valid[:-1] & valid[1:]
         actions = state.actions  # actions[j] was applied after pose j (j < H - 1 matter)
+        if applied is not None:  # what the rover held since the previous step
+            held = jnp.asarray(applied, actions.dtype)
+            held = ctx.vehicle.clip_action(jnp.where(jnp.isfinite(held), held, actions[-1]))
+            actions = actions.at[-1].set(held)
         applied_to = actions[1:]  # action applied at step j-1, aligned with transitions
 
         W = c.window
@@ -1497,7 +1510,7 @@ class Learner(eqx.Module):
             active & jnp.all(jnp.isfinite(learned_action)), learned_action, baseline_action
         )
         acted = jnp.where(active, LEARNED, BASELINE).astype(jnp.int32)
-        applied = ctx.vehicle.clip_action(action)
+        commanded = ctx.vehicle.clip_action(action)
         switched = active != state.learned_active
         first_switch = jnp.where(
             jnp.isnan(state.first_switch_time) & active,
@@ -1507,7 +1520,7 @@ class Learner(eqx.Module):
 
         # 5. next generations
         features = _shift(state.features, self.policy.features(obs_learner))
-        new_actions = _shift(state.actions, applied)
+        new_actions = _shift(actions, commanded)
         K_inverse = fit.inverse_model(
             features[-c.inverse_window :],
             new_actions[-c.inverse_window :],
@@ -1646,8 +1659,8 @@ class OnlineLearner(eqx.Module):
         dynamic, static = eqx.partition(self, eqx.is_array)
 
         @jax.jit
-        def step(state, measurement, time):
-            return eqx.combine(dynamic, static).step(state, measurement, time)
+        def step(state, measurement, time, applied=None):
+            return eqx.combine(dynamic, static).step(state, measurement, time, applied)
 
         return step
 
@@ -1693,7 +1706,11 @@ class OnlineLearner(eqx.Module):
             sc.vehicle.cg_to_rear,
         )
 
-    def step(self, state, measurement, time):
+    def step(self, state, measurement, time, applied=None):
+        """One control period from a raw pose ``measurement`` ``[x, y, psi]`` (NaN where a
+        reading is missing); ``applied``: what the rover actually held over the period
+        that ends now, where it may differ from the action returned at the previous step
+        (:meth:`Learner.step`)."""
         est, learner_state = state
         est = jax.lax.cond(
             time == 0,
@@ -1701,6 +1718,6 @@ class OnlineLearner(eqx.Module):
             lambda: sensing.update(self.scenario.estimator, est, measurement, self.scenario.dt),
         )
         learner_state, action, info = self.learner.step(
-            learner_state, self._observe(est.mean), time
+            learner_state, self._observe(est.mean), time, applied
         )
         return (est, learner_state), self.scenario.vehicle.clip_action(action), info

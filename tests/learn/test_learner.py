@@ -282,6 +282,50 @@ def test_nan_measurement_does_not_corrupt_populations(icy_run):
     assert np.all(np.isfinite(np.asarray(info.estimates.value)))
 
 
+@ONLINE
+def test_the_learner_learns_from_the_actions_the_rover_applied(icy_run):
+    # a rover driven by another controller than the learner's own fallback (a safety
+    # layer, a teleoperator): the icy terrain's baseline drive replayed through a learner
+    # whose baseline has other gains, so that what it would have done differs from what
+    # the rover did by up to about 1 rad/s. Told the applied actions (Eqs. 3-4 propagate
+    # with them) it learns mu_w; told nothing, it propagates its own and does not.
+    from terralearn.control import BaselineParams
+    from terralearn.experiment.run import baseline_controller
+
+    scenario, learner, _ = icy_run
+    log = simulate(scenario, baseline_controller(), jax.random.key(3), jnp.asarray(100.0), 201)
+    z, applied = np.asarray(log.trace.measurement), np.asarray(log.trace.action)
+    config = dataclasses.replace(learner.config, min_learning_time=jnp.float32(jnp.inf))
+    other = BaselineParams(speed_gain=jnp.float32(3.0), wheelbase=jnp.float32(0.6))
+    learner = dataclasses.replace(learner, config=config, baseline=other)
+    online = OnlineLearner(learner=learner, scenario=scenario)
+    step = eqx.filter_jit(online.step)
+
+    def replay(told, steps=201, feed_back=False):
+        state = online.init(jax.random.key(7), jnp.asarray(z[0]))
+        own, action = [], None
+        for k in range(steps):
+            held = None
+            if k and told:
+                held = jnp.asarray(action if feed_back else applied[k - 1])
+            state, action, info = step(state, jnp.asarray(z[k]), np.float32(k * 0.2), held)
+            own.append(np.asarray(action))
+        return np.array(own), info.estimates
+
+    own, told = replay(True)
+    assert np.max(np.abs(own - applied)) > 0.5  # the learner's own actions are not the rover's
+    _, untold = replay(False)
+    mu_w = 0.6
+    assert bool(told.identifiable[1]) and abs(float(told.value[1]) / mu_w - 1.0) < 0.05
+    assert float(told.low[1]) <= mu_w <= float(told.high[1])
+    assert not (bool(untold.identifiable[1]) and abs(float(untold.value[1]) / mu_w - 1) < 0.05)
+    # fed back its own actions as the applied ones, it is the learner told nothing
+    short_fed, fed = replay(True, 40, feed_back=True)
+    short_untold, plain = replay(False, 40)
+    np.testing.assert_allclose(short_fed, short_untold, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(fed.value), np.asarray(plain.value), rtol=1e-5)
+
+
 def test_model_equations_print_physics(icy_run):
     _, learner, result = icy_run
     text = learner.model_equations(result.controller_state)
