@@ -1,10 +1,14 @@
-"""Atomic file writes: a temporary file beside the target, then a rename."""
+"""File input and output without JAX: atomic writes (a temporary file beside the target,
+then a rename) and the drive logs that ``terralearn identify`` reads (checked before the
+command pays JAX's import)."""
 
 from __future__ import annotations
 
 import os
 import tempfile
 from pathlib import Path
+
+import numpy as np
 
 
 def atomic_write(path: str | Path, data: bytes) -> None:
@@ -38,3 +42,34 @@ def checked_header(path, header, file_format: str, version: int, what: str) -> d
     if header.get("version") != version:
         raise ValueError(f"{path}: unsupported {what} version {header.get('version')}")
     return header
+
+
+#: the columns a log must have: measured pose and applied action per control period (the
+#: names of ``terralearn run --trace`` and ``reproduce``'s ``traces/``)
+LOG_COLUMNS = ("x_meas", "y_meas", "psi_meas", "steer", "wheel_rate")
+
+
+def read_log(path):
+    """``(measurements (T, 3), applied (T, 2), times (T,) or None)`` from a Parquet log with
+    :data:`LOG_COLUMNS` (and optionally ``time`` [s]). ``ValueError`` naming what is
+    missing or not numeric."""
+    import pyarrow.parquet as pq
+
+    try:
+        table = pq.read_table(path)
+    except Exception as error:  # pyarrow raises several types for a file that is not Parquet
+        raise ValueError(f"not a Parquet file ({type(error).__name__})") from None
+    missing = [c for c in LOG_COLUMNS if c not in table.column_names]
+    if missing:
+        raise ValueError(f"no column {', '.join(missing)} (needs {', '.join(LOG_COLUMNS)})")
+    columns = {}
+    for name in (*LOG_COLUMNS, "time"):
+        if name not in table.column_names:
+            continue
+        try:
+            columns[name] = np.asarray(table.column(name).to_numpy(zero_copy_only=False), float)
+        except (TypeError, ValueError):
+            raise ValueError(f"column {name}: not numeric") from None
+    measurements = np.stack([columns[c] for c in LOG_COLUMNS[:3]], axis=1)
+    applied = np.stack([columns[c] for c in LOG_COLUMNS[3:]], axis=1)
+    return measurements, applied, columns.get("time")

@@ -200,6 +200,27 @@ def build_parser() -> argparse.ArgumentParser:
         "file", help="a learner state (terralearn run --save-state, OnlineLearner.save)"
     )
     show.add_argument("--json", action="store_true", help="print its header as one JSON object")
+    ident = sub.add_parser(
+        "identify",
+        help="learn the terrain model from a logged drive (measured poses, applied actions)",
+    )
+    ident.add_argument(
+        "log",
+        help="Parquet, one row per control period: x_meas, y_meas, psi_meas, steer, wheel_rate"
+        " (time optional)",
+    )
+    ident.add_argument("--slope", type=_finite, help="the slope the rover drove on [deg], [0, 60)")
+    ident.add_argument(
+        "--config", metavar="FILE.toml", help="[scenario] (vehicle, dt) and [learner] tables"
+    )
+    ident.add_argument("--model", default="appendix", help=f"one of {', '.join(MODELS)}")
+    ident.add_argument("--learner", default="default", help="default or paper (Table 2)")
+    ident.add_argument("--seed", type=_integer, default=0, help="PRNG seed of the learner")
+    ident.add_argument(
+        "--save-state", metavar="FILE", help="the learner's state after the log (--warm-start)"
+    )
+    ident.add_argument("--force", action="store_true", help="replace an existing --save-state")
+    ident.add_argument("--json", action="store_true", help="print one JSON object")
     nn = run.add_argument_group("neural-network comparator (--controller nn)")
     nn.add_argument("--network", metavar="FILE", help="load trained networks instead of training")
     nn.add_argument("--save-network", metavar="FILE", help="save the trained networks to FILE")
@@ -836,6 +857,97 @@ def _show(args) -> int:
     return 0
 
 
+def _identify(args) -> int:
+    """``terralearn identify LOG``: the learner replayed over a logged drive
+    (:func:`terralearn.experiment.identify.identify_log`)."""
+    if not os.path.isfile(args.log):
+        raise UsageError(f"argument log: no such file {args.log!r}")
+    if args.slope is not None and not 0.0 <= args.slope < 60.0:
+        raise UsageError(f"argument --slope: must be in [0, 60) degrees, got {args.slope}")
+    if args.model not in MODELS:
+        raise UsageError(
+            f"argument --model: unknown model {args.model!r} (choose from {', '.join(MODELS)})"
+        )
+    if args.learner not in ("default", "paper"):
+        raise UsageError(
+            f"argument --learner: unknown configuration {args.learner!r} (choose from default,"
+            " paper)"
+        )
+    if args.save_state is not None:
+        _check_new_file("--save-state", args.save_state, args.force)
+    import numpy as np
+
+    from ._io import read_log
+
+    try:  # read and checked before JAX loads
+        measurements, applied, times = read_log(args.log)
+    except (ValueError, OSError) as error:
+        raise UsageError(f"argument log: {error}") from None
+    rows = measurements.shape[0]
+    if rows < 2:
+        raise UsageError(f"argument log: {rows} rows; needs at least 2 control periods")
+    if not np.all(np.isfinite(applied) | np.isnan(applied)):
+        raise UsageError("argument log: steer and wheel_rate must be finite (NaN: not known)")
+    config = _load_config(args.config)
+    scenario = config.scenario
+    if args.slope is not None:
+        scenario = scenario.replace(slope=math.radians(args.slope))
+    learner_config = _learner_config(args, config)
+    dt = float(scenario.dt)
+    if times is not None and rows > 1:
+        step = float(np.median(np.diff(times)))
+        if not abs(step - dt) <= 0.01 * dt:
+            raise UsageError(
+                f"argument log: its time column steps by {step:g} s, the learner's control"
+                f" period is {dt:g} s ([scenario] dt in --config)"
+            )
+    _enable_compilation_cache()
+    import time as clock
+
+    import jax
+
+    from .experiment.identify import identify_log
+    from .learn import FrictionModel, ViscousCoulombModel
+
+    model = FrictionModel() if args.model == "appendix" else ViscousCoulombModel()
+    start = clock.perf_counter()
+    online, state, info = identify_log(
+        scenario, measurements, applied, learner_config, model, jax.random.key(args.seed)
+    )
+    estimates = jax.tree.map(np.asarray, info.estimates)
+    wall = clock.perf_counter() - start
+    out = {
+        "log": args.log,
+        "periods": rows,
+        "duration_s": rows * dt,
+        "slope_deg": scenario.terrain.slope_deg,
+        "model": args.model,
+        "learner_config": args.learner,
+        "seed": args.seed,
+    }
+    for i, name in enumerate(model.names):
+        out[f"{name}_hat"] = float(estimates.value[i])
+        out[f"{name}_ci"] = [float(estimates.low[i]), float(estimates.high[i])]
+        out[f"{name}_identifiable"] = bool(estimates.identifiable[i])
+    out["wall_s"] = wall
+    out["state_file"] = args.save_state
+    if args.save_state is not None:
+        metadata = {"command": "terralearn identify", "log": os.path.basename(args.log)}
+        metadata.update({k: out[k] for k in ("periods", "slope_deg", "model", "seed")})
+        online.save(args.save_state, state, (rows - 1) * dt, metadata)
+    if args.json:
+        print(json.dumps({k: _finite_or_none(v) for k, v in out.items()}, allow_nan=False))
+        return 0
+    print(
+        f"{args.log}: {rows} control periods ({rows * dt:g} s) on a {out['slope_deg']:g} deg"
+        f" slope, {wall:.1f} s"
+    )
+    print(model.equations(estimates.value, estimates.low, estimates.high, estimates.identifiable))
+    if args.save_state is not None:
+        print(f"learner state written to {args.save_state} (terralearn show, --warm-start)")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     import signal
 
@@ -851,6 +963,8 @@ def main(argv: list[str] | None = None) -> int:
             return _report(args)
         if args.command == "show":
             return _show(args)
+        if args.command == "identify":
+            return _identify(args)
         if args.command == "sweep":
             return _sweep(args)
         if args.command == "run":

@@ -532,3 +532,71 @@ def test_run_config_errors_name_the_key_and_write_nothing(tmp_path, capsys, text
     lines = captured.err.strip().splitlines()
     assert len(lines) == 1 and key in lines[0] and lines[0].startswith("terralearn run: error: ")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.toml"]
+
+
+def _log(path, rows=20, dt=0.2, drop=(), **columns):
+    """A small drive log in ``terralearn identify``'s columns (``drop``: leave these out)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    data = {"time": np.arange(rows) * dt}
+    data.update({c: np.zeros(rows) for c in ("x_meas", "y_meas", "psi_meas", "steer")})
+    data["wheel_rate"] = np.ones(rows)
+    data.update(columns)
+    pq.write_table(pa.table({k: v for k, v in data.items() if k not in drop}), path)
+    return str(path)
+
+
+@pytest.mark.parametrize(
+    "make, args, name",
+    [
+        (lambda d: str(d / "none.parquet"), (), "argument log: no such file"),
+        (lambda d: "pyproject.toml", (), "not a Parquet file"),
+        (lambda d: _log(d / "a.parquet", drop=("steer",)), (), "no column steer"),
+        (lambda d: _log(d / "b.parquet", dt=0.1), (), "time column steps by 0.1 s"),
+        (lambda d: _log(d / "c.parquet", rows=1), (), "1 rows"),
+        (lambda d: _log(d / "d.parquet", steer=np.full(20, np.inf)), (), "must be finite"),
+        (lambda d: _log(d / "e.parquet"), ("--slope", "75"), "--slope"),
+        (lambda d: _log(d / "f.parquet"), ("--model", "poly"), "--model"),
+        (lambda d: _log(d / "g.parquet"), ("--learner", "fast"), "--learner"),
+        (lambda d: _log(d / "h.parquet"), ("--save-state", "pyproject.toml"), "--save-state"),
+    ],
+)
+def test_identify_bad_input_is_one_line_exit_2(tmp_path, make, args, name):
+    proc = _run("identify", make(tmp_path), *args)
+    assert proc.returncode == 2 and proc.stdout == ""
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and name in lines[0], proc.stderr
+    assert lines[0].startswith("terralearn identify: error: ")
+
+
+def test_identify_learns_the_terrain_from_a_drives_log(icy_day_one, tmp_path, capsys):
+    # the icy drive's own trace (measured poses and applied actions, the learned policy
+    # driving from the switch on) as a rover's log, replayed through the learner: mu_w
+    # from the log alone, and a state file a rover warm-starts from
+    import signal
+
+    import pyarrow.parquet as pq
+
+    from terralearn import cli
+    from terralearn.learn import checkpoint
+
+    _, _, trace = icy_day_one
+    state = tmp_path / "day0.npz"
+    handler = signal.getsignal(signal.SIGTERM)
+    try:
+        argv = ["identify", str(trace), "--slope", "20", "--json", "--save-state", str(state)]
+        code = cli.main(argv)
+    finally:
+        signal.signal(signal.SIGTERM, handler)
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    out = json.loads(captured.out)
+    assert out["periods"] == pq.read_metadata(trace).num_rows and out["slope_deg"] == 20.0
+    low, high = out["mu_w_ci"]
+    assert out["mu_w_identifiable"] and low <= 0.6 <= high
+    assert out["mu_w_hat"] == pytest.approx(0.6, rel=0.05)
+    assert out["mu_s_ci"][0] <= 3.0 <= out["mu_s_ci"][1]
+    header = checkpoint.read_header(state)
+    assert header["metadata"]["command"] == "terralearn identify"
+    assert header["coefficients"]["mu_w"]["identifiable"]
