@@ -911,10 +911,10 @@ def _identify(args) -> int:
 
     model = FrictionModel() if args.model == "appendix" else ViscousCoulombModel()
     start = clock.perf_counter()
-    online, state, info = identify_log(
+    online, state, estimates = identify_log(
         scenario, measurements, applied, learner_config, model, jax.random.key(args.seed)
     )
-    estimates = jax.tree.map(np.asarray, info.estimates)
+    estimates = jax.tree.map(np.asarray, estimates)
     wall = clock.perf_counter() - start
     out = {
         "log": args.log,

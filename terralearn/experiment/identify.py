@@ -22,12 +22,30 @@ import dataclasses
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .._io import LOG_COLUMNS, read_log
 from ..learn import Learner, LearnerConfig, OnlineLearner
 from ..scenario import Scenario
 
 __all__ = ["LOG_COLUMNS", "identify_log", "read_log"]
+
+
+@eqx.filter_jit
+def _replay(online, key, measurements, held, times, count):
+    """The online step over the first ``count`` rows (a traced count: one compilation per
+    padded length, not per log)."""
+
+    def body(k, state):
+        state, _, _ = online.step(state, measurements[k], times[k], held[k])
+        return state
+
+    return jax.lax.fori_loop(0, count, body, online.init(key, measurements[0]))
+
+
+def _padded(rows: int) -> int:
+    """The rows a log of ``rows`` is padded to: a power of two, at least 256."""
+    return max(256, 1 << (rows - 1).bit_length())
 
 
 def identify_log(
@@ -42,36 +60,30 @@ def identify_log(
     ``scenario.dt``; NaN where a reading is missing) and ``applied`` ``(T, 2)`` (``[phi,
     omega_w]`` held from row ``k`` to row ``k + 1``) through the online learner of
     ``config`` and ``model`` on ``scenario`` (its vehicle, slope and control period: what
-    the rover knows; its friction values are not used). Returns ``(online, state, info)``:
-    the :class:`~terralearn.learn.OnlineLearner`, its state after the last row and the
-    last step's :class:`~terralearn.learn.learner.LearnerInfo`."""
-    measurements = jnp.asarray(measurements, jnp.float32)
-    applied = jnp.asarray(applied, jnp.float32)
+    the rover knows; its friction values are not used). Returns ``(online, state,
+    estimates)``: the :class:`~terralearn.learn.OnlineLearner`, its state after the last
+    row (what :meth:`~terralearn.learn.OnlineLearner.save` writes) and the learner's
+    :class:`~terralearn.learn.learner.Estimates` in it."""
+    measurements = np.asarray(measurements, np.float32)
+    applied = np.asarray(applied, np.float32)
     if measurements.ndim != 2 or measurements.shape[1] != 3:
         raise ValueError(f"measurements: shape {measurements.shape}; must be (T, 3)")
-    if applied.shape != (measurements.shape[0], 2):
-        raise ValueError(f"applied: shape {applied.shape}; must be ({measurements.shape[0]}, 2)")
-    if measurements.shape[0] < 2:
-        raise ValueError(f"measurements: {measurements.shape[0]} rows; need at least 2")
+    rows = measurements.shape[0]
+    if applied.shape != (rows, 2):
+        raise ValueError(f"applied: shape {applied.shape}; must be ({rows}, 2)")
+    if rows < 2:
+        raise ValueError(f"measurements: {rows} rows; need at least 2")
     config = dataclasses.replace(config or LearnerConfig(), min_learning_time=float("inf"))
     learner = Learner.for_scenario(scenario.traced_terrain(), config.traced(), model=model)
     online = OnlineLearner(learner=learner, scenario=scenario.traced_terrain())
     key = jax.random.key(0) if key is None else key
-    dt = jnp.float32(scenario.dt)
-    # row k's step is told what was held since row k - 1; the first row has nothing before
-    held = jnp.concatenate([jnp.full((1, 2), jnp.nan, jnp.float32), applied[:-1]])
-    times = jnp.arange(measurements.shape[0], dtype=jnp.float32) * dt
-
-    @eqx.filter_jit
-    def replay(online, key, measurements, held, times):
-        def body(state, row):
-            z, a, t = row
-            state, _, info = online.step(state, z, t, a)
-            return state, info
-
-        start = online.init(key, measurements[0])
-        state, infos = jax.lax.scan(body, start, (measurements, held, times))
-        return state, jax.tree.map(lambda x: x[-1], infos)
-
-    state, info = replay(online, key, measurements, held, times)
-    return online, state, info
+    # row k's step is told what was held since row k - 1; the first row has nothing before.
+    # Padded (never stepped) to a length shared by logs of similar length
+    size = _padded(rows)
+    padded_z = np.full((size, 3), np.nan, np.float32)
+    padded_z[:rows] = measurements
+    held = np.full((size, 2), np.nan, np.float32)
+    held[1:rows] = applied[:-1]
+    times = np.arange(size, dtype=np.float32) * np.float32(scenario.dt)
+    state = _replay(online, key, padded_z, held, times, jnp.int32(rows))
+    return online, state, learner.estimates(state[1])
