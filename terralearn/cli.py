@@ -978,6 +978,9 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as error:  # argparse's own prefix, so every refusal reads alike
         print(f"terralearn {args.command}: error: {error}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader went away (`| head`): stop quietly, as cat does
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     return 0
 
 
