@@ -1717,7 +1717,10 @@ class OnlineLearner(eqx.Module):
             lambda: est,
             lambda: sensing.update(self.scenario.estimator, est, measurement, self.scenario.dt),
         )
+        # any closed-loop controller may be wrapped (the baseline, the network): only the
+        # learner takes what was applied
+        told = () if applied is None else (applied,)
         learner_state, action, info = self.learner.step(
-            learner_state, self._observe(est.mean), time, applied
+            learner_state, self._observe(est.mean), time, *told
         )
         return (est, learner_state), self.scenario.vehicle.clip_action(action), info
