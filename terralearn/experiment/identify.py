@@ -11,10 +11,9 @@ The learner's state after the last row holds the learned model, its intervals an
 identifiability, and the control population's gains; saved with
 :meth:`~terralearn.learn.OnlineLearner.save`, it is the file a rover warm-starts from.
 
-The replay is one compiled loop of the same step a rover calls (its estimates those of
-calling the step once per row from Python, to float rounding: tested), over the log padded
-to a power of two with a traced row count, so logs of similar length share one
-compilation. The gains of the saved control population were scored against the
+The replay is one compiled loop (``jax.lax.fori_loop``) of the same step a rover calls,
+over the log padded to a power of two with a traced row count, so logs of similar length
+share one compilation. The gains of the saved control population were scored against the
 scenario's track, which the log's driver may not have followed.
 """
 

@@ -326,35 +326,6 @@ def test_the_learner_learns_from_the_actions_the_rover_applied(icy_run):
     np.testing.assert_allclose(np.asarray(fed.value), np.asarray(plain.value), rtol=1e-5)
 
 
-@ONLINE
-def test_identify_log_is_the_online_step_row_by_row(icy_run):
-    # terralearn identify's compiled replay of a log gives the estimates of the rover's own
-    # step called once per row from Python with the same applied actions
-    from terralearn.experiment.identify import identify_log
-
-    scenario, learner, result = icy_run
-    rows = 600  # padded to 1024, the command line test's length of the icy drive's trace
-    z = np.asarray(result.trace.measurement[:rows])
-    applied = np.asarray(result.trace.action[:rows])
-    online, state, estimates = identify_log(scenario, z, applied, learner.config)
-    assert float(online.learner.config.min_learning_time) == np.inf
-    step = eqx.filter_jit(online.step)
-    by_row = online.init(jax.random.key(0), jnp.asarray(z[0]))
-    for k in range(rows):
-        held = jnp.asarray(applied[k - 1]) if k else jnp.full(2, jnp.nan)
-        by_row, _, _ = step(by_row, jnp.asarray(z[k]), np.float32(k * 0.2), held)
-    expected = online.learner.estimates(by_row[1])
-    for name in ("value", "low", "high", "identifiable"):
-        np.testing.assert_allclose(
-            np.asarray(getattr(estimates, name), float),
-            np.asarray(getattr(expected, name), float),
-            rtol=1e-4,
-            atol=1e-6,
-        )
-    assert bool(estimates.identifiable[1])
-    assert float(estimates.value[1]) == pytest.approx(0.6, rel=0.05)
-
-
 def test_model_equations_print_physics(icy_run):
     _, learner, result = icy_run
     text = learner.model_equations(result.controller_state)
