@@ -894,7 +894,7 @@ def _identify(args) -> int:
         scenario = scenario.replace(slope=math.radians(args.slope))
     learner_config = _learner_config(args, config)
     dt = float(scenario.dt)
-    if times is not None and rows > 1:
+    if times is not None:
         step = float(np.median(np.diff(times)))
         if not abs(step - dt) <= 0.01 * dt:
             raise UsageError(
