@@ -1,4 +1,4 @@
-"""Command line: ``terralearn run``, ``sweep``, ``reproduce``, ``report``, ``show``.
+"""Command line: ``terralearn run``, ``sweep``, ``reproduce``, ``report``, ``show``, ``identify``.
 
 Bad input gets one line on stderr naming the argument, exit status 2, no traceback.
 """
