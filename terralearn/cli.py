@@ -219,7 +219,14 @@ def build_parser() -> argparse.ArgumentParser:
     ident.add_argument(
         "--save-state", metavar="FILE", help="the learner's state after the log (--warm-start)"
     )
-    ident.add_argument("--force", action="store_true", help="replace an existing --save-state")
+    ident.add_argument(
+        "--trace",
+        metavar="FILE.parquet",
+        help="the estimates, 95%% intervals and identifiability after every row of the log",
+    )
+    ident.add_argument(
+        "--force", action="store_true", help="replace an existing --save-state or --trace"
+    )
     ident.add_argument("--json", action="store_true", help="print one JSON object")
     nn = run.add_argument_group("neural-network comparator (--controller nn)")
     nn.add_argument("--network", metavar="FILE", help="load trained networks instead of training")
@@ -873,8 +880,11 @@ def _identify(args) -> int:
             f"argument --learner: unknown configuration {args.learner!r} (choose from default,"
             " paper)"
         )
-    if args.save_state is not None:
-        _check_new_file("--save-state", args.save_state, args.force)
+    if args.trace is not None and not args.trace.endswith(".parquet"):
+        raise UsageError(f"argument --trace: must end in .parquet, got {args.trace!r}")
+    for flag, path in (("--save-state", args.save_state), ("--trace", args.trace)):
+        if path is not None:
+            _check_new_file(flag, path, args.force)
     import numpy as np
 
     from ._io import read_log
@@ -911,10 +921,11 @@ def _identify(args) -> int:
 
     model = FrictionModel() if args.model == "appendix" else ViscousCoulombModel()
     start = clock.perf_counter()
-    online, state, estimates = identify_log(
+    online, state, history = identify_log(
         scenario, measurements, applied, learner_config, model, jax.random.key(args.seed)
     )
-    estimates = jax.tree.map(np.asarray, estimates)
+    history = jax.tree.map(np.asarray, history)
+    estimates = jax.tree.map(np.asarray, online.learner.estimates(state[1]))
     wall = clock.perf_counter() - start
     out = {
         "log": args.log,
@@ -929,8 +940,25 @@ def _identify(args) -> int:
         out[f"{name}_hat"] = float(estimates.value[i])
         out[f"{name}_ci"] = [float(estimates.low[i]), float(estimates.high[i])]
         out[f"{name}_identifiable"] = bool(estimates.identifiable[i])
+        # from when on the log located it for good (None: not identifiable at its end)
+        lost = np.flatnonzero(~history.identifiable[:, i])
+        since = (lost[-1] + 1 if lost.size else 0) * dt if estimates.identifiable[i] else None
+        out[f"{name}_identifiable_since_s"] = since
     out["wall_s"] = wall
     out["state_file"] = args.save_state
+    out["trace_file"] = args.trace
+    if args.trace is not None:
+        import pyarrow as pa
+
+        from .experiment.traces import write_parquet
+
+        columns = {"step": np.arange(rows, dtype=np.int32), "time": np.arange(rows) * dt}
+        for i, name in enumerate(model.names):
+            columns[f"{name}_hat"] = history.value[:, i]
+            columns[f"{name}_low"] = history.low[:, i]
+            columns[f"{name}_high"] = history.high[:, i]
+            columns[f"{name}_identifiable"] = history.identifiable[:, i]
+        write_parquet(args.trace, pa.table(columns))
     if args.save_state is not None:
         metadata = {"command": "terralearn identify", "log": os.path.basename(args.log)}
         metadata.update({k: out[k] for k in ("periods", "slope_deg", "model", "seed")})
@@ -943,8 +971,14 @@ def _identify(args) -> int:
         f" slope, {wall:.1f} s"
     )
     print(model.equations(estimates.value, estimates.low, estimates.high, estimates.identifiable))
+    for name in model.names:
+        since = out[f"{name}_identifiable_since_s"]
+        if since is not None:
+            print(f"  {name} identifiable from {since:g} s of the log on")
     if args.save_state is not None:
         print(f"learner state written to {args.save_state} (terralearn show, --warm-start)")
+    if args.trace is not None:
+        print(f"estimates after every control period written to {args.trace}")
     return 0
 
 

@@ -560,6 +560,7 @@ def _log(path, rows=20, dt=0.2, drop=(), **columns):
         (lambda d: _log(d / "f.parquet"), ("--model", "poly"), "--model"),
         (lambda d: _log(d / "g.parquet"), ("--learner", "fast"), "--learner"),
         (lambda d: _log(d / "h.parquet"), ("--save-state", "pyproject.toml"), "--save-state"),
+        (lambda d: _log(d / "i.parquet"), ("--trace", "estimates.csv"), "--trace"),
     ],
 )
 def test_identify_bad_input_is_one_line_exit_2(tmp_path, make, args, name):
@@ -582,11 +583,11 @@ def test_identify_learns_the_terrain_from_a_drives_log(icy_day_one, tmp_path, ca
     from terralearn.learn import checkpoint
 
     _, _, trace = icy_day_one
-    state = tmp_path / "day0.npz"
+    state, estimates = tmp_path / "day0.npz", tmp_path / "estimates.parquet"
     handler = signal.getsignal(signal.SIGTERM)
     try:
         argv = ["identify", str(trace), "--slope", "20", "--json", "--save-state", str(state)]
-        code = cli.main(argv)
+        code = cli.main([*argv, "--trace", str(estimates)])
     finally:
         signal.signal(signal.SIGTERM, handler)
     captured = capsys.readouterr()
@@ -600,3 +601,12 @@ def test_identify_learns_the_terrain_from_a_drives_log(icy_day_one, tmp_path, ca
     header = checkpoint.read_header(state)
     assert header["metadata"]["command"] == "terralearn identify"
     assert header["coefficients"]["mu_w"]["identifiable"]
+    assert header["coefficients"]["mu_w"]["value"] == pytest.approx(out["mu_w_hat"])
+    # the estimates after every row: the last row's are the reported ones, and mu_w is
+    # identifiable on every row from the reported time on, not on the row before it
+    rows = pq.read_table(estimates).to_pydict()
+    assert len(rows["step"]) == out["periods"]
+    assert rows["mu_w_hat"][-1] == pytest.approx(out["mu_w_hat"], rel=1e-4)
+    first = round(out["mu_w_identifiable_since_s"] / 0.2)
+    assert all(rows["mu_w_identifiable"][first:]) and 0 < first < out["periods"]
+    assert not rows["mu_w_identifiable"][first - 1]

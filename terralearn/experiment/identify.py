@@ -36,13 +36,21 @@ __all__ = ["LOG_COLUMNS", "identify_log", "read_log"]
 @eqx.filter_jit
 def _replay(online, key, measurements, held, times, count):
     """The online step over the first ``count`` rows (a traced count: one compilation per
-    padded length, not per log)."""
+    padded length, not per log); the state after them and the estimates after each row
+    (the rows past ``count`` repeat the last)."""
 
-    def body(k, state):
-        state, _, _ = online.step(state, measurements[k], times[k], held[k])
-        return state
+    def body(state, k):
+        def go(state):
+            state, _, info = online.step(state, measurements[k], times[k], held[k])
+            return state, info.estimates
 
-    return jax.lax.fori_loop(0, count, body, online.init(key, measurements[0]))
+        def stay(state):
+            return state, online.learner.estimates(state[1])
+
+        return jax.lax.cond(k < count, go, stay, state)
+
+    start = online.init(key, measurements[0])
+    return jax.lax.scan(body, start, jnp.arange(measurements.shape[0]))
 
 
 def _padded(rows: int) -> int:
@@ -65,7 +73,8 @@ def identify_log(
     the rover knows; its friction values are not used). Returns ``(online, state,
     estimates)``: the :class:`~terralearn.learn.OnlineLearner`, its state after the last
     row (what :meth:`~terralearn.learn.OnlineLearner.save` writes) and the learner's
-    :class:`~terralearn.learn.learner.Estimates` in it."""
+    :class:`~terralearn.learn.learner.Estimates` after each row, ``(T, D)`` per field
+    (the last row's are the state's)."""
     measurements = np.asarray(measurements, np.float32)
     applied = np.asarray(applied, np.float32)
     if measurements.ndim != 2 or measurements.shape[1] != 3:
@@ -87,5 +96,5 @@ def identify_log(
     held = np.full((size, 2), np.nan, np.float32)
     held[1:rows] = applied[:-1]
     times = np.arange(size, dtype=np.float32) * np.float32(scenario.dt)
-    state = _replay(online, key, padded_z, held, times, jnp.int32(rows))
-    return online, state, learner.estimates(state[1])
+    state, estimates = _replay(online, key, padded_z, held, times, jnp.int32(rows))
+    return online, state, jax.tree.map(lambda x: x[:rows], estimates)
