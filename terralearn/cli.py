@@ -259,11 +259,7 @@ def _validate_run(args) -> None:
         raise UsageError("argument --known-friction: only with --controller ga")
     if args.known_friction and 0.0 in (args.mu_s, args.mu_w, args.c_s, args.c_w):
         raise UsageError("argument --known-friction: needs every coefficient > 0 (a pinned range)")
-    if args.learner not in ("default", "paper"):
-        raise UsageError(
-            f"argument --learner: unknown configuration {args.learner!r} (choose from default,"
-            " paper)"
-        )
+    _validate_learner_name(args)
     if args.controller != "ga":
         learner_flags = (
             ("--learner", args.learner != "default"),
@@ -288,6 +284,14 @@ def _validate_run(args) -> None:
         raise UsageError(f"argument --network: no such file {args.network!r}")
     if args.save_network is not None:
         _check_writable("--save-network", args.save_network)
+
+
+def _validate_learner_name(args) -> None:
+    if args.learner not in ("default", "paper"):
+        raise UsageError(
+            f"argument --learner: unknown configuration {args.learner!r} (choose from default,"
+            " paper)"
+        )
 
 
 def _validate_warm_start(args) -> None:
@@ -603,11 +607,7 @@ def _validate_sweep(args) -> None:
             raise UsageError(f"argument {flag}: must be >= 1, got {value}")
     if args.first_seed < 0:
         raise UsageError(f"argument --first-seed: must be >= 0, got {args.first_seed}")
-    if args.learner not in ("default", "paper"):
-        raise UsageError(
-            f"argument --learner: unknown configuration {args.learner!r} (choose from default,"
-            " paper)"
-        )
+    _validate_learner_name(args)
     if args.cores is not None and args.cores < 1:
         raise UsageError(f"argument --cores: must be >= 1, got {args.cores}")
     _validate_warm_start(args)
@@ -875,11 +875,7 @@ def _identify(args) -> int:
         raise UsageError(
             f"argument --model: unknown model {args.model!r} (choose from {', '.join(MODELS)})"
         )
-    if args.learner not in ("default", "paper"):
-        raise UsageError(
-            f"argument --learner: unknown configuration {args.learner!r} (choose from default,"
-            " paper)"
-        )
+    _validate_learner_name(args)
     if args.trace is not None and not args.trace.endswith(".parquet"):
         raise UsageError(f"argument --trace: must end in .parquet, got {args.trace!r}")
     for flag, path in (("--save-state", args.save_state), ("--trace", args.trace)):
