@@ -269,11 +269,7 @@ def _validate_run(args) -> None:
             if given:
                 raise UsageError(f"argument {flag}: only with --controller ga")
     _validate_warm_start(args)
-    if args.trace is not None and not args.trace.endswith(".parquet"):
-        raise UsageError(f"argument --trace: must end in .parquet, got {args.trace!r}")
-    for flag, path in (("--save-state", args.save_state), ("--trace", args.trace)):
-        if path is not None:
-            _check_new_file(flag, path, args.force)
+    _validate_outputs(args)
     if args.controller != "nn":
         for flag, value in (("--network", args.network), ("--save-network", args.save_network)):
             if value is not None:
@@ -284,6 +280,16 @@ def _validate_run(args) -> None:
         raise UsageError(f"argument --network: no such file {args.network!r}")
     if args.save_network is not None:
         _check_writable("--save-network", args.save_network)
+
+
+def _validate_outputs(args) -> None:
+    """``--save-state`` and ``--trace`` (``.parquet``): new files in writable folders, or
+    replaced with ``--force``."""
+    if args.trace is not None and not args.trace.endswith(".parquet"):
+        raise UsageError(f"argument --trace: must end in .parquet, got {args.trace!r}")
+    for flag, path in (("--save-state", args.save_state), ("--trace", args.trace)):
+        if path is not None:
+            _check_new_file(flag, path, args.force)
 
 
 def _validate_learner_name(args) -> None:
@@ -876,11 +882,7 @@ def _identify(args) -> int:
             f"argument --model: unknown model {args.model!r} (choose from {', '.join(MODELS)})"
         )
     _validate_learner_name(args)
-    if args.trace is not None and not args.trace.endswith(".parquet"):
-        raise UsageError(f"argument --trace: must end in .parquet, got {args.trace!r}")
-    for flag, path in (("--save-state", args.save_state), ("--trace", args.trace)):
-        if path is not None:
-            _check_new_file(flag, path, args.force)
+    _validate_outputs(args)
     import numpy as np
 
     from ._io import read_log
