@@ -73,3 +73,55 @@ def read_log(path):
     measurements = np.stack([columns[c] for c in LOG_COLUMNS[:3]], axis=1)
     applied = np.stack([columns[c] for c in LOG_COLUMNS[3:]], axis=1)
     return measurements, applied, columns.get("time")
+
+
+#: the most control periods one gap of a log may span (a longer one is more likely a
+#: wrong time than a pause; split such a log where the rover stopped)
+MAX_GAP_PERIODS = 1000
+
+
+def log_on_grid(measurements, applied, times, dt, tolerance=0.25):
+    """The log's rows placed on the control period grid of its first row's time: each row
+    at period ``round((t - t_0) / dt)``, within ``tolerance`` periods of it. A period that
+    no row falls on (a dropped row) gets a missing measurement (NaN) and the action of the
+    row before it, which the actuators held until the next command. Returns
+    ``(measurements (N, 3), applied (N, 2), filled (N,) bool)`` with ``N`` the periods
+    from the first row to the last. ``ValueError`` naming the first row that is not
+    finite, off the grid, not a period after the row before it, or after a gap of more
+    than :data:`MAX_GAP_PERIODS`."""
+    times = np.asarray(times, float)
+    bad = np.flatnonzero(~np.isfinite(times))
+    if bad.size:
+        raise ValueError(f"row {bad[0]}: time is not finite")
+    periods = (times - times[0]) / dt
+    index = np.rint(periods).astype(np.int64)
+    off = np.flatnonzero(np.abs(periods - index) > tolerance)
+    if off.size:
+        i = off[0]
+        raise ValueError(
+            f"row {i}: time {times[i]:g} s is {abs(periods[i] - index[i]):.2f} periods off the"
+            f" {dt:g} s control period grid of row 0 (at most {tolerance:g})"
+        )
+    steps = np.diff(index)
+    back = np.flatnonzero(steps < 1)
+    if back.size:
+        i = back[0] + 1
+        raise ValueError(
+            f"row {i}: time {times[i]:g} s is not a control period after row {i - 1}'s"
+            f" {times[i - 1]:g} s"
+        )
+    long = np.flatnonzero(steps > MAX_GAP_PERIODS)
+    if long.size:
+        i = long[0] + 1
+        raise ValueError(
+            f"row {i}: time {times[i]:g} s is {steps[i - 1]} control periods after row"
+            f" {i - 1} (at most {MAX_GAP_PERIODS}; split the log there)"
+        )
+    n = int(index[-1]) + 1
+    grid_z = np.full((n, 3), np.nan)
+    grid_z[index] = measurements
+    # each period's action: that of the last row at or before it (held)
+    last_row = np.searchsorted(index, np.arange(n), side="right") - 1
+    filled = np.ones(n, bool)
+    filled[index] = False
+    return grid_z, np.asarray(applied, float)[last_row], filled

@@ -207,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
     ident.add_argument(
         "log",
         help="Parquet, one row per control period: x_meas, y_meas, psi_meas, steer, wheel_rate"
-        " (time optional)",
+        " (time optional [s]: then a dropped row is a period without a measurement)",
     )
     ident.add_argument("--slope", type=_finite, help="the slope the rover drove on [deg], [0, 60)")
     ident.add_argument(
@@ -222,7 +222,7 @@ def build_parser() -> argparse.ArgumentParser:
     ident.add_argument(
         "--trace",
         metavar="FILE.parquet",
-        help="the estimates, 95%% intervals and identifiability after every row of the log",
+        help="the estimates, 95%% intervals and identifiability after every control period",
     )
     ident.add_argument(
         "--force", action="store_true", help="replace an existing --save-state or --trace"
@@ -885,7 +885,7 @@ def _identify(args) -> int:
     _validate_outputs(args)
     import numpy as np
 
-    from ._io import read_log
+    from ._io import log_on_grid, read_log
 
     try:  # read and checked before JAX loads
         measurements, applied, times = read_log(args.log)
@@ -902,13 +902,23 @@ def _identify(args) -> int:
         scenario = scenario.replace(slope=math.radians(args.slope))
     learner_config = _learner_config(args, config)
     dt = float(scenario.dt)
+    filled = np.zeros(rows, bool)
     if times is not None:
+        bad = np.flatnonzero(~np.isfinite(times))
+        if bad.size:
+            raise UsageError(f"argument log: row {bad[0]}: time is not finite")
         step = float(np.median(np.diff(times)))
         if not abs(step - dt) <= 0.01 * dt:
             raise UsageError(
                 f"argument log: its time column steps by {step:g} s, the learner's control"
                 f" period is {dt:g} s ([scenario] dt in --config)"
             )
+        try:  # dropped rows become periods without a measurement
+            measurements, applied, filled = log_on_grid(measurements, applied, times, dt)
+        except ValueError as error:
+            raise UsageError(f"argument log: {error}") from None
+    periods = measurements.shape[0]
+    measured = np.all(np.isfinite(measurements), axis=1)
     _enable_compilation_cache()
     import time as clock
 
@@ -927,8 +937,11 @@ def _identify(args) -> int:
     wall = clock.perf_counter() - start
     out = {
         "log": args.log,
-        "periods": rows,
-        "duration_s": rows * dt,
+        "rows": rows,
+        "periods": periods,
+        "missing_periods": int(np.sum(~measured)),
+        "dropped_rows": int(np.sum(filled)),
+        "duration_s": periods * dt,
         "slope_deg": scenario.terrain.slope_deg,
         "model": args.model,
         "learner_config": args.learner,
@@ -950,7 +963,11 @@ def _identify(args) -> int:
 
         from .experiment.traces import write_parquet
 
-        columns = {"step": np.arange(rows, dtype=np.int32), "time": np.arange(rows) * dt}
+        columns = {
+            "step": np.arange(periods, dtype=np.int32),
+            "time": np.arange(periods) * dt,
+            "measured": measured,
+        }
         for i, name in enumerate(model.names):
             columns[f"{name}_hat"] = history.value[:, i]
             columns[f"{name}_low"] = history.low[:, i]
@@ -960,13 +977,16 @@ def _identify(args) -> int:
     if args.save_state is not None:
         metadata = {"command": "terralearn identify", "log": os.path.basename(args.log)}
         metadata.update({k: out[k] for k in ("periods", "slope_deg", "model", "seed")})
-        online.save(args.save_state, state, (rows - 1) * dt, metadata)
+        online.save(args.save_state, state, (periods - 1) * dt, metadata)
     if args.json:
         print(json.dumps({k: _finite_or_none(v) for k, v in out.items()}, allow_nan=False))
         return 0
+    missing = out["missing_periods"]
     print(
-        f"{args.log}: {rows} control periods ({rows * dt:g} s) on a {out['slope_deg']:g} deg"
-        f" slope, {wall:.1f} s"
+        f"{args.log}: {periods} control periods ({periods * dt:g} s) on a"
+        f" {out['slope_deg']:g} deg slope"
+        + (f", {missing} of them without a measurement" if missing else "")
+        + f", {wall:.1f} s"
     )
     print(model.equations(estimates.value, estimates.low, estimates.high, estimates.identifiable))
     for name in model.names:

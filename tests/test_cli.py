@@ -547,6 +547,13 @@ def _log(path, rows=20, dt=0.2, drop=(), **columns):
     return str(path)
 
 
+def _times(row, shift, rows=20, dt=0.2):
+    """A log's time column on the control period grid but for ``row``, moved by ``shift``."""
+    times = np.arange(rows) * dt
+    times[row] += shift
+    return times
+
+
 @pytest.mark.parametrize(
     "make, args, name",
     [
@@ -561,6 +568,10 @@ def _log(path, rows=20, dt=0.2, drop=(), **columns):
         (lambda d: _log(d / "g.parquet"), ("--learner", "fast"), "--learner"),
         (lambda d: _log(d / "h.parquet"), ("--save-state", "pyproject.toml"), "--save-state"),
         (lambda d: _log(d / "i.parquet"), ("--trace", "estimates.csv"), "--trace"),
+        (lambda d: _log(d / "j.parquet", time=_times(5, 0.1)), (), "row 5: time 1.1 s is 0.50"),
+        (lambda d: _log(d / "k.parquet", time=_times(5, -0.2)), (), "row 5: time 0.8 s is not"),
+        (lambda d: _log(d / "l.parquet", time=_times(19, 999)), (), "row 19: time 1002.8 s"),
+        (lambda d: _log(d / "m.parquet", time=_times(3, np.nan)), (), "row 3: time is not"),
     ],
 )
 def test_identify_bad_input_is_one_line_exit_2(tmp_path, make, args, name):
@@ -571,29 +582,36 @@ def test_identify_bad_input_is_one_line_exit_2(tmp_path, make, args, name):
     assert lines[0].startswith("terralearn identify: error: ")
 
 
-def test_identify_learns_the_terrain_from_a_drives_log(icy_day_one, tmp_path, capsys):
-    # the icy drive's own trace (measured poses and applied actions, the learned policy
-    # driving from the switch on) as a rover's log, replayed through the learner: mu_w
-    # from the log alone, and a state file a rover warm-starts from
+def _identify_here(capsys, log, *args):
+    """``terralearn identify LOG --slope 20 --json ARGS`` in this process (the compiled
+    replay is shared with the other tests here); its JSON."""
     import signal
 
-    import pyarrow.parquet as pq
-
     from terralearn import cli
-    from terralearn.learn import checkpoint
 
-    _, _, trace = icy_day_one
-    state, estimates = tmp_path / "day0.npz", tmp_path / "estimates.parquet"
     handler = signal.getsignal(signal.SIGTERM)
     try:
-        argv = ["identify", str(trace), "--slope", "20", "--json", "--save-state", str(state)]
-        code = cli.main([*argv, "--trace", str(estimates)])
+        code = cli.main(["identify", str(log), "--slope", "20", "--json", *map(str, args)])
     finally:
         signal.signal(signal.SIGTERM, handler)
     captured = capsys.readouterr()
     assert code == 0, captured.err
-    out = json.loads(captured.out)
+    return json.loads(captured.out)
+
+
+def test_identify_learns_the_terrain_from_a_drives_log(icy_day_one, tmp_path, capsys):
+    # the icy drive's own trace (measured poses and applied actions, the learned policy
+    # driving from the switch on) as a rover's log, replayed through the learner: mu_w
+    # from the log alone, and a state file a rover warm-starts from
+    import pyarrow.parquet as pq
+
+    from terralearn.learn import checkpoint
+
+    _, _, trace = icy_day_one
+    state, estimates = tmp_path / "day0.npz", tmp_path / "estimates.parquet"
+    out = _identify_here(capsys, trace, "--save-state", state, "--trace", estimates)
     assert out["periods"] == pq.read_metadata(trace).num_rows and out["slope_deg"] == 20.0
+    assert out["missing_periods"] == out["dropped_rows"] == 0
     low, high = out["mu_w_ci"]
     assert out["mu_w_identifiable"] and low <= 0.6 <= high
     assert out["mu_w_hat"] == pytest.approx(0.6, rel=0.05)
@@ -610,3 +628,28 @@ def test_identify_learns_the_terrain_from_a_drives_log(icy_day_one, tmp_path, ca
     first = round(out["mu_w_identifiable_since_s"] / 0.2)
     assert all(rows["mu_w_identifiable"][first:]) and 0 < first < out["periods"]
     assert not rows["mu_w_identifiable"][first - 1]
+
+
+def test_identify_places_a_log_with_dropped_rows_on_the_control_period_grid(
+    icy_day_one, tmp_path, capsys
+):
+    # the icy drive's log with 5 s of rows lost in a turn and a few single rows: by its
+    # time column each row keeps its period, the lost ones are periods without a
+    # measurement (no evidence), and mu_w is learned as from the whole log
+    import pyarrow.parquet as pq
+
+    _, _, trace = icy_day_one
+    table = pq.read_table(trace)
+    periods = table.num_rows
+    lost = np.r_[150:175, 260, 261, 400]
+    kept = np.setdiff1d(np.arange(periods), lost)
+    log, estimates = tmp_path / "gappy.parquet", tmp_path / "estimates.parquet"
+    pq.write_table(table.take(kept), log)
+    out = _identify_here(capsys, log, "--trace", estimates)
+    assert out["rows"] == kept.size and out["periods"] == periods
+    assert out["dropped_rows"] == out["missing_periods"] == lost.size
+    measured = np.asarray(pq.read_table(estimates).column("measured"))
+    assert np.array_equal(np.flatnonzero(~measured), lost)
+    low, high = out["mu_w_ci"]
+    assert out["mu_w_identifiable"] and low <= 0.6 <= high
+    assert out["mu_w_hat"] == pytest.approx(0.6, rel=0.05)

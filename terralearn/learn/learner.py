@@ -924,7 +924,9 @@ class Learner(eqx.Module):
         )
 
     # ------------------------------------------------------------------ step
-    def step(self, state: LearnerState, observation: Observation, time, applied=None):
+    def step(
+        self, state: LearnerState, observation: Observation, time, applied=None, measured=None
+    ):
         """One control period; returns ``(state, action, info)``.
 
         ``applied``: the action ``[phi, omega_w]`` the rover actually held over the period
@@ -934,6 +936,12 @@ class Learner(eqx.Module):
         Both fitness functions propagate with the actions actually applied (Eqs. 3-4), so
         the learner learns from what the rover did. ``None`` (the closed loop's): the
         returned action, clipped to the limits; a non-finite entry keeps that one too.
+
+        ``measured``: whether this period's estimate rests on a measurement (``False``
+        where the pose reading was missing and the estimator only predicted through it).
+        An unmeasured period is no evidence: no transition into or out of it enters
+        either fitness, the evidence, the chains or the inverse model (the estimator's
+        extrapolation is not the rover's motion). ``None``: measured.
         """
         c = self.config
         ctx = self.context
@@ -944,7 +952,8 @@ class Learner(eqx.Module):
         #    with the estimator's velocities for now (replaced below by the model's).
         poses = _shift(state.poses, pose)
         velocities = _shift(state.velocities, estimate[jnp.array([2, 3, 5])])
-        valid = _shift(state.valid, jnp.ones((), bool))
+        measured = jnp.ones((), bool) if measured is None else jnp.asarray(measured, bool)
+        valid = _shift(state.valid, measured)
         history = _shift(state.estimate_history, estimate)
         # transitions j-1 -> j exist where both ends are valid
         starts = jnp.concatenate(
@@ -1708,9 +1717,10 @@ class OnlineLearner(eqx.Module):
 
     def step(self, state, measurement, time, applied=None):
         """One control period from a raw pose ``measurement`` ``[x, y, psi]`` (NaN where a
-        reading is missing); ``applied``: what the rover actually held over the period
-        that ends now, where it may differ from the action returned at the previous step
-        (:meth:`Learner.step`)."""
+        reading is missing: the period is then no evidence for the learner, which still
+        acts on the estimator's prediction); ``applied``: what the rover actually held over
+        the period that ends now, where it may differ from the action returned at the
+        previous step (:meth:`Learner.step`)."""
         est, learner_state = state
         est = jax.lax.cond(
             time == 0,
@@ -1718,9 +1728,12 @@ class OnlineLearner(eqx.Module):
             lambda: sensing.update(self.scenario.estimator, est, measurement, self.scenario.dt),
         )
         # any closed-loop controller may be wrapped (the baseline, the network): only the
-        # learner takes what was applied
-        told = () if applied is None else (applied,)
+        # learner takes what was applied, and whether this period was measured (all three
+        # pose components finite; the estimator predicts through a missing one)
+        told = {} if applied is None else {"applied": applied}
+        if isinstance(self.learner, Learner):
+            told["measured"] = jnp.all(jnp.isfinite(jnp.asarray(measurement)))
         learner_state, action, info = self.learner.step(
-            learner_state, self._observe(est.mean), time, *told
+            learner_state, self._observe(est.mean), time, **told
         )
         return (est, learner_state), self.scenario.vehicle.clip_action(action), info

@@ -269,12 +269,21 @@ def test_nan_measurement_does_not_corrupt_populations(icy_run):
     online = OnlineLearner(learner=learner, scenario=scenario)
     step = eqx.filter_jit(online.step)
     z = np.asarray(result.trace.measurement[:60]).copy()
-    z[30] = np.nan
-    z[31, 2] = np.inf
+    z[30:38] = np.nan  # a dropout of 1.6 s, and a heading reading lost
+    z[38, 2] = np.inf
     state = online.init(jax.random.key(7), jnp.asarray(z[0]))
+    counts, flags = [], []
     for k in range(60):
         state, action, info = step(state, jnp.asarray(z[k]), np.float32(k * 0.2))
         assert np.all(np.isfinite(np.asarray(action)))
+        counts.append(float(state[1].residual_count))
+        flags.append(bool(state[1].valid[-1]))
+    # the unmeasured periods 30-38 are no evidence: the transitions into and out of them
+    # (29 -> 30 to 38 -> 39) add no residual, though the estimator's predictions through
+    # the dropout are finite; the next transition (39 -> 40) adds one again
+    grew = np.diff(counts) > 0.5
+    assert not np.any(grew[29:39]) and grew[39], counts
+    assert flags == [k < 30 or k > 38 for k in range(60)]
     learner_state = state[1]
     for pop in (learner_state.dynamics, learner_state.control):
         assert np.all(np.isfinite(np.asarray(pop.members)))
