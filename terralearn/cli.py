@@ -79,6 +79,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="longitudinal viscous coefficient c_w [N s/m] (>= 0; default: tied to mu_w)",
     )
     run.add_argument(
+        "--dropout",
+        type=_finite,
+        help="probability that a control period's pose reading is lost, in [0, 1) (default 0:"
+        " every reading arrives, Table 1)",
+    )
+    run.add_argument(
         "--model",
         default="appendix",
         help="--controller ga: the dynamics model it learns: appendix (mu_s, mu_w; Eq. 21, the"
@@ -254,6 +260,8 @@ def _validate_run(args) -> None:
     for flag, value in coefficients:
         if value is not None and value < 0.0:
             raise UsageError(f"argument {flag}: must be >= 0, got {value}")
+    if args.dropout is not None and not 0.0 <= args.dropout < 1.0:
+        raise UsageError(f"argument --dropout: must be in [0, 1), got {args.dropout}")
     _validate_model(args)
     if args.known_friction and args.controller != "ga":
         raise UsageError("argument --known-friction: only with --controller ga")
@@ -360,7 +368,8 @@ def _enable_compilation_cache() -> None:
 
 def _scenario(args, base=None):
     """``base`` (the configuration's scenario; default the paper's) with the terrain of
-    ``--slope``, ``--mu-s``, ``--mu-w``, ``--c-s`` and ``--c-w``."""
+    ``--slope``, ``--mu-s``, ``--mu-w``, ``--c-s`` and ``--c-w``, and the sensor's
+    ``--dropout`` (``terralearn run``)."""
     if base is None:
         from .scenario import Scenario
 
@@ -375,6 +384,10 @@ def _scenario(args, base=None):
     for name in ("c_s", "c_w"):
         if getattr(args, name, None) is not None:
             changes[name] = getattr(args, name)
+    if getattr(args, "dropout", None) is not None:
+        import dataclasses
+
+        changes["noise"] = dataclasses.replace(base.noise, dropout=args.dropout)
     return base.replace(**changes)
 
 
@@ -410,6 +423,12 @@ def _run(args) -> dict:
         result, wall = run_baseline(scenario, args.seed, args.laps, config.baseline)
         out = {**summary("baseline", args.seed, args.laps, result.metrics, wall), "result": result}
     out["trace_file"] = args.trace
+    import numpy as np
+
+    trace = out["result"].trace
+    measured = np.all(np.isfinite(np.asarray(trace.measurement)), axis=1)
+    out["dropout"] = float(scenario.noise.dropout)
+    out["lost_readings"] = int(np.sum(np.asarray(trace.active) & ~measured))
     if args.trace is not None:
         from .experiment.traces import trace_table, write_parquet
 
@@ -507,11 +526,14 @@ def _terrain_keys(scenario) -> dict:
 
 
 def _terrain_text(out: dict) -> str:
-    """``slope=.. deg mu_s=.. mu_w=..``, with the viscous coefficients where not tied."""
+    """``slope=.. deg mu_s=.. mu_w=..``, with the viscous coefficients where not tied and
+    the sensor's dropout where set."""
     text = f"slope={out['slope_deg']:.1f} deg mu_s={out['mu_s']:g} mu_w={out['mu_w']:g}"
     for c, mu in _TIED:
         if out[c] != out[mu]:
             text += f" {c}={out[c]:g}"
+    if out.get("dropout"):
+        text += f" dropout={out['dropout']:g} ({out['lost_readings']} readings lost)"
     return text
 
 
@@ -953,7 +975,8 @@ def _identify(args) -> int:
         out[f"{name}_identifiable"] = bool(estimates.identifiable[i])
         # from when on the log located it for good (None: not identifiable at its end)
         lost = np.flatnonzero(~history.identifiable[:, i])
-        since = (lost[-1] + 1 if lost.size else 0) * dt if estimates.identifiable[i] else None
+        since = (lost[-1] + 1 if lost.size else 0) if estimates.identifiable[i] else None
+        since = None if since is None else round(since * dt, 9)
         out[f"{name}_identifiable_since_s"] = since
     out["wall_s"] = wall
     out["state_file"] = args.save_state

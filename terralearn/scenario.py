@@ -70,22 +70,26 @@ class Scenario(eqx.Module):
 
     def traced_terrain(self) -> Scenario:
         """A copy with the base terrain's values (``slope``, ``mu_s``, ``mu_w``, and ``c_s``,
-        ``c_w`` where set) as float32 arrays. Under :func:`equinox.filter_jit` a Python
-        float is a constant of the compiled program, so every new terrain compiles the
-        closed loop again (a learner's: about half a minute on two cores); as arrays they
-        are traced, and a run on another terrain is the same program (loaded from the
-        persistent compilation cache)."""
+        ``c_w`` where set) and the sensor's ``dropout`` as float32 arrays. Under
+        :func:`equinox.filter_jit` a Python float is a constant of the compiled program,
+        so every new terrain compiles the closed loop again (a learner's: about half a
+        minute on two cores); as arrays they are traced, and a run on another terrain is
+        the same program (loaded from the persistent compilation cache)."""
         terrain = self.terrain
         viscous = {  # set ones only: None (tied to mu) stays None, not traced
             n: jnp.float32(getattr(terrain, n))
             for n in ("c_s", "c_w")
             if getattr(terrain, n) is not None
         }
-        return self.replace(
+        traced = self.replace(
             slope=jnp.float32(terrain.slope),
             mu_s=jnp.float32(terrain.mu_s),
             mu_w=jnp.float32(terrain.mu_w),
             **viscous,
+        )
+        # the sensor's dropout rate too: a run with lost readings is the same program
+        return traced.replace(
+            noise=dataclasses.replace(self.noise, dropout=jnp.float32(self.noise.dropout))
         )
 
     def replace(self, **changes) -> Scenario:

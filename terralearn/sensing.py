@@ -34,10 +34,14 @@ class SensorNoise(eqx.Module):
     ----------
     position_std : 1-sigma noise on x and y [m] (1.3e-4).
     heading_std : 1-sigma noise on psi [rad] (0.83e-4).
+    dropout : probability that a control period's reading is lost, all three components
+        (NaN), independently from period to period; ``[0, 1)``. Not in the paper (0: every
+        reading arrives, Table 1's setting); see :func:`drop`.
     """
 
     position_std: float | Scalar = 1.3e-4
     heading_std: float | Scalar = 0.83e-4
+    dropout: float | Scalar = 0.0
 
 
 def measure(key: Key, noise: SensorNoise, state: State) -> Measurement:
@@ -47,6 +51,14 @@ def measure(key: Key, noise: SensorNoise, state: State) -> Measurement:
     )
     pose = state[jnp.array([0, 1, 4])] + std * jax.random.normal(key, (3,), dtype=state.dtype)
     return pose.at[2].set(wrap_angle(pose[2]))
+
+
+def drop(key: Key, noise: SensorNoise, measurement: Measurement) -> Measurement:
+    """``measurement``, or NaN in every component with probability ``noise.dropout`` (a
+    lost reading; the filter then predicts through the period). ``key`` must not be the
+    one :func:`measure` drew the noise with."""
+    lost = jax.random.uniform(key, dtype=measurement.dtype) < noise.dropout
+    return jnp.where(lost, jnp.nan, measurement)
 
 
 class KalmanFilter(eqx.Module):

@@ -25,6 +25,8 @@ def _run(*args):
         (["--mu-s", "-0.5"], "--mu-s"),
         (["--mu-w", "abc"], "--mu-w"),
         (["--mu-w", "nan"], "--mu-w"),
+        (["--dropout", "1"], "--dropout"),
+        (["--dropout", "-0.1"], "--dropout"),
         (["--controller", "nn", "--network", "/nonexistent/net.eqx"], "--network"),
         (["--controller", "baseline", "--network", "x.eqx"], "--network"),
         (["--controller", "nn", "--save-network", "/nonexistent/dir/net.eqx"], "--save-network"),
@@ -509,6 +511,7 @@ def test_sweep_of_the_separated_friction_model():
     [
         ("[learner]\nwindw = 3\n", ("--controller", "ga"), "learner.windw"),
         ("[scenario]\nslope_deg = 75.0\n", (), "scenario.slope_deg"),
+        ("[scenario.noise]\ndropout = 1.0\n", (), "scenario.noise.dropout: must be < 1"),
         ("[learner]\nwindow = 30\n", ("--controller", "ga", "--learner", "paper"), "--learner"),
     ],
 )

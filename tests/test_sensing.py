@@ -72,3 +72,14 @@ def test_heading_wraps_across_pi():
         state = sensing.update(filt, state, jnp.array([0.0, 0.0, angle]), 0.2)
     assert abs(float(state.mean[5]) - 0.5) < 1e-2
     assert abs(float(sensing.wrap_angle(state.mean[4] - (3.1 + 0.5 * 0.2 * 19)))) < 1e-3
+
+
+def test_dropout_loses_whole_readings_at_its_rate():
+    keys = jax.random.split(jax.random.key(2), 20000)
+    z = jnp.tile(jnp.array([1.0, 2.0, 0.5]), (keys.shape[0], 1))
+    for rate in (0.0, 0.1, 0.5):
+        out = np.asarray(jax.vmap(sensing.drop, (0, None, 0))(keys, SensorNoise(dropout=rate), z))
+        lost = np.isnan(out).any(1)
+        assert np.all(np.isnan(out[lost])) and np.array_equal(out[~lost], np.asarray(z)[~lost])
+        # binomial: within 4 standard deviations of the rate
+        assert abs(lost.mean() - rate) <= 4 * np.sqrt(rate * (1 - rate) / keys.shape[0])

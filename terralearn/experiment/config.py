@@ -98,6 +98,8 @@ _POSITIVE = {
     "learner.evidence_forgetting",
     "learner.smoothing_time",
 }
+#: keys that must be below 1 (a probability that cannot be certain)
+_BELOW_ONE = {"scenario.noise.dropout"}
 _AT_MOST_ONE = {
     "learner.crossover_rate",
     "learner.evidence_forgetting",
@@ -156,6 +158,8 @@ def _check_number(key: str, value, like):
         raise ConfigError(f"{key}: must be >= 0, got {value}")
     if key in _AT_MOST_ONE and value > 1:
         raise ConfigError(f"{key}: must be <= 1, got {value}")
+    if key in _BELOW_ONE and value >= 1:
+        raise ConfigError(f"{key}: must be < 1, got {value}")
     if key in _ABOVE_ONE and value <= 1:
         raise ConfigError(f"{key}: must be > 1, got {value}")
     return value

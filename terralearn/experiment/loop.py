@@ -7,7 +7,9 @@ A controller is any object with the two pure methods
     step(controller_state, observation, time) -> (controller_state, action, info)
 
 where ``info`` is a pytree with an integer field ``acted`` (who produced the action, 0:
-baseline, 1: learned policy); the whole ``info`` is recorded in the trace.
+baseline, 1: learned policy); the whole ``info`` is recorded in the trace. A controller
+whose class sets ``takes_measured = True`` (the learner) gets ``measured=`` too: whether
+this period's pose reading arrived (``SensorNoise.dropout`` loses some).
 :class:`PolicyController` wraps a stateless ``policy(params, observation)``.
 The whole loop is compiled, and jits and vmaps over seeds and scenarios. It stops one
 step after the lap target is reached (a ``jax.lax.while_loop`` over preallocated trace
@@ -95,6 +97,12 @@ class Trace(eqx.Module):
     controller: object = None
 
 
+def _takes_measured(controller) -> bool:
+    """Whether ``controller.step`` takes ``measured`` (a learner: whether this period's
+    reading arrived); the others get the three arguments of the protocol above."""
+    return bool(getattr(controller, "takes_measured", False))
+
+
 class _Carry(eqx.Module):
     truth: Array
     estimator: sensing.EstimatorState
@@ -151,13 +159,18 @@ def closed_loop(
         time = index * dt
         truth = carry.truth
         z = sensing.measure(noise_key, scenario.noise, truth)
+        # a reading may be lost (not the first: the filter starts from it)
+        lost = sensing.drop(jax.random.fold_in(noise_key, 1), scenario.noise, z)
+        z = jnp.where(index > 0, lost, z)
         est = jax.lax.cond(
             index == 0,
             lambda: carry.estimator,
             lambda: sensing.update(scenario.estimator, carry.estimator, z, dt),
         )
         obs = make_observation(est.mean)
-        controller_state, action, info = controller.step(carry.controller, obs, time)
+        # a learner takes no evidence from a period whose reading was lost
+        told = {"measured": jnp.all(jnp.isfinite(z))} if _takes_measured(controller) else {}
+        controller_state, action, info = controller.step(carry.controller, obs, time, **told)
         action = scenario.vehicle.clip_action(action)
         new_truth, contact = scenario.stepper.step(physics, truth, action, time, dt)
 

@@ -555,6 +555,8 @@ class Learner(eqx.Module):
     #: (no defaults, so that a subclass may add fields without them)
     prior: LearnerState | None
     prior_evidence: bool = eqx.field(static=True)
+    #: ``step`` takes ``measured`` (the closed loop and :class:`OnlineLearner` pass it)
+    takes_measured = True
 
     @classmethod
     def for_scenario(
@@ -969,6 +971,13 @@ class Learner(eqx.Module):
             axis=1,
         )
         transition_valid = valid[:-1] & valid[1:]
+        # evidence only from transitions whose chain starts from a model-based velocity:
+        # one whose chain start (the period before its start) was lost starts its second
+        # leg from the estimator's velocities, poor after a dropout (docs/learner.md
+        # section 10). Without lost readings this is transition_valid.
+        ages = jnp.arange(valid.shape[0] - 1, -1, -1)  # periods before this one
+        lost = (ages <= state.steps) & ~valid  # a period of this drive without a reading
+        anchored = transition_valid & jnp.concatenate([jnp.ones((1,), bool), ~lost[:-2]])
         actions = state.actions  # actions[j] was applied after pose j (j < H - 1 matter)
         if applied is not None:  # what the rover held since the previous step
             held = jnp.asarray(applied, actions.dtype)
@@ -1097,8 +1106,8 @@ class Learner(eqx.Module):
             # whitened window errors plus the older evidence as a Gauss-Newton quadratic
             # (the marginalisation of a sliding-window estimator; docs/learner.md)
             window = jax.vmap(fit.window_dynamics_fitness, (0, None, None, None))(
-                window_predictions, targets[-W:], transition_valid[-W:], 1.0 / variance
-            ) * jnp.maximum(jnp.sum(transition_valid[-W:]), 1)
+                window_predictions, targets[-W:], anchored[-W:], 1.0 / variance
+            ) * jnp.maximum(jnp.sum(anchored[-W:]), 1)
             delta = members - prior_center
             # delta_p^T I delta_p as a sum of D^2 products (a dot here becomes a library
             # call on the CPU, slower than the fused loop at this size)
@@ -1207,7 +1216,7 @@ class Learner(eqx.Module):
             # step's error whitened by it (10^4-10^5 times the usual) would swamp the
             # smoothed errors of every chain alike for half a minute
             # (docs/learner.md section 4)
-            scored = chain_ok & (state.residual_count >= MIN_WHITENING_RESIDUALS)
+            scored = chain_ok & anchored[-1] & (state.residual_count >= MIN_WHITENING_RESIDUALS)
             chain_error = jnp.where(
                 scored,
                 jnp.where(
@@ -1249,7 +1258,6 @@ class Learner(eqx.Module):
         theta_best = dyn_state.best
 
         # 2. accumulate evidence on the newest transition, linearised at the previous best
-        has_transition = transition_valid[-1]
         predicted_now = probe_predictions[0]
         r0 = fit.pose_error(predicted_now, targets[-1])
         plus = jax.vmap(fit.pose_error, (0, None))(probe_predictions[1 : D + 1], targets[-1])
@@ -1257,7 +1265,8 @@ class Learner(eqx.Module):
             probe_predictions[D + 1 : 2 * D + 1], targets[-1]
         )
         J = ((plus - minus) / (2.0 * lin_step[:, None])).T  # (3, D)
-        finite = has_transition & jnp.all(jnp.isfinite(r0)) & jnp.all(jnp.isfinite(J))
+        predicted = transition_valid[-1] & jnp.all(jnp.isfinite(r0)) & jnp.all(jnp.isfinite(J))
+        finite = predicted & anchored[-1]  # this step's evidence
         J = jnp.where(finite, J, 0.0)
         if c.range_test:
             # the step locates coefficient d from both sides only if moving it by the
@@ -1380,9 +1389,10 @@ class Learner(eqx.Module):
             + (located_count, located_kernel, located_count_trail),
         )
 
-        # model-based velocity at this step (the learned model's one-step prediction)
+        # model-based velocity at this step (the learned model's one-step prediction; also
+        # from a transition that is no evidence, so that the next one starts from it)
         model_velocity = jnp.where(
-            finite, predicted_now[jnp.array([2, 3, 5])], estimate[jnp.array([2, 3, 5])]
+            predicted, predicted_now[jnp.array([2, 3, 5])], estimate[jnp.array([2, 3, 5])]
         )
         velocities = velocities.at[-1].set(model_velocity)
         if use_chains:  # out of the velocity trap: the challenger's own velocities
@@ -1731,7 +1741,7 @@ class OnlineLearner(eqx.Module):
         # learner takes what was applied, and whether this period was measured (all three
         # pose components finite; the estimator predicts through a missing one)
         told = {} if applied is None else {"applied": applied}
-        if isinstance(self.learner, Learner):
+        if getattr(self.learner, "takes_measured", False):
             told["measured"] = jnp.all(jnp.isfinite(jnp.asarray(measurement)))
         learner_state, action, info = self.learner.step(
             learner_state, self._observe(est.mean), time, **told

@@ -127,6 +127,31 @@ def test_online_mode_gives_the_batch_numbers(icy_run, shared_program):
 
 
 @ONLINE
+def test_a_drive_with_lost_readings_learns_from_the_rest_and_online_is_batch(
+    icy_run, shared_program
+):
+    # a fifth of the readings lost (SensorNoise.dropout; traced, so the icy drive's own
+    # program): the learner takes those periods as no evidence and still learns mu_w,
+    # and the online step on the same measurements (NaN where lost) acts as the batch did
+    scenario, learner, _ = icy_run
+    noise = dataclasses.replace(scenario.noise, dropout=jnp.float32(0.2))
+    lossy = scenario.replace(noise=noise)
+    result = simulate(lossy, learner, jax.random.key(7), jnp.asarray(100.0), STEPS)
+    active = np.asarray(result.trace.active)
+    z = np.asarray(result.trace.measurement)
+    lost = ~np.all(np.isfinite(z), axis=1)
+    assert np.all(np.isnan(z[lost])) and not lost[0]
+    assert 0.15 < lost[active].mean() < 0.25
+    est = result.trace.controller.estimates
+    value, low, high = (float(x[-1, 1]) for x in (est.value, est.low, est.high))
+    assert bool(est.identifiable[-1, 1]) and low <= 0.6 <= high
+    assert value == pytest.approx(0.6, rel=0.05)
+    with shared_program("icy-step"):
+        _, actions = online_step_times(learner, lossy, jax.random.key(7), z[:50])
+    np.testing.assert_allclose(actions, np.asarray(result.trace.action[:50]), atol=1e-4)
+
+
+@ONLINE
 def test_compiled_step_gives_the_filter_jit_actions(icy_run, shared_program):
     scenario, learner, result = icy_run
     online = OnlineLearner(learner=learner, scenario=scenario)
@@ -280,9 +305,10 @@ def test_nan_measurement_does_not_corrupt_populations(icy_run):
         flags.append(bool(state[1].valid[-1]))
     # the unmeasured periods 30-38 are no evidence: the transitions into and out of them
     # (29 -> 30 to 38 -> 39) add no residual, though the estimator's predictions through
-    # the dropout are finite; the next transition (39 -> 40) adds one again
+    # the dropout are finite, nor does 39 -> 40, whose chain would start from the
+    # estimator's velocities at 39; 40 -> 41 adds one again
     grew = np.diff(counts) > 0.5
-    assert not np.any(grew[29:39]) and grew[39], counts
+    assert not np.any(grew[29:40]) and grew[40], counts
     assert flags == [k < 30 or k > 38 for k in range(60)]
     learner_state = state[1]
     for pop in (learner_state.dynamics, learner_state.control):
