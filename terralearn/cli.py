@@ -148,6 +148,11 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--mu-s", type=_finite_list, help="mu_s values, a,b,... (default 5)")
     sw.add_argument("--mu-w", type=_finite_list, help="mu_w values, a,b,... (default 1)")
     sw.add_argument(
+        "--dropout",
+        type=_finite_list,
+        help="rates of lost pose readings, a,b,... in [0, 1) (default: the --config's, 0)",
+    )
+    sw.add_argument(
         "--c-s", type=_finite_list, help="viscous c_s values [N s/m], a,b,... (default: tied)"
     )
     sw.add_argument(
@@ -654,6 +659,9 @@ def _validate_sweep(args) -> None:
         bad = [v for v in values or () if v < 0.0]
         if bad:
             raise UsageError(f"argument {flag}: must be >= 0, got {bad[0]}")
+    bad = [v for v in args.dropout or () if not 0.0 <= v < 1.0]
+    if bad:
+        raise UsageError(f"argument --dropout: must be in [0, 1), got {bad[0]}")
     _validate_model(args)
     if args.out is not None:
         if not args.out.endswith(".parquet"):
@@ -690,6 +698,7 @@ def _sweep(args) -> int:
             getattr(args, name) or (None if c is None else [round(float(c), 6)])
             for name, c in (("c_s", terrain.c_s), ("c_w", terrain.c_w))
         ),
+        dropout=args.dropout,
     )
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     rows, walls = campaign(
@@ -759,8 +768,9 @@ def _print_sweep(info, terrains, rows, out) -> None:
 
     ga = info["controller"] == "ga"
     varied = list(info["settings"][0])
-    # the terrain's columns: slope, mu_s, mu_w and the viscous ones where the grid sets them
-    shown = ["mu_s", "mu_w", *(c for c in ("c_s", "c_w") if c in terrains[0])]
+    # the terrain's columns: slope, mu_s, mu_w, the viscous ones and the sensor's dropout
+    # where the grid sets them
+    shown = ["mu_s", "mu_w", *(c for c in ("c_s", "c_w", "dropout") if c in terrains[0])]
     names = info["coefficients"]
     listed = ", ".join(names)
     header = ["slope", *shown, *varied, "laps (min)", "J_tot baseline, median"]

@@ -395,24 +395,32 @@ def test_sweep_writes_one_row_per_run_and_each_is_that_single_run(tmp_path):
 
     out = tmp_path / "sweep.parquet"
     args = ["--controller", "baseline", "--seeds", "2", "--first-seed", "3", "--laps", "1"]
-    args += ["--slope", "30,20", "--mu-w", "1,0.6", "--cores", "2", "--out", str(out)]
+    args += ["--slope", "30,20", "--mu-w", "1,0.6", "--dropout", "0,0.3"]
+    args += ["--cores", "2", "--out", str(out)]
     proc = _run("sweep", *args)
     assert proc.returncode == 0, proc.stderr
     assert "2 device(s)" in proc.stdout and f"wrote {out}" in proc.stdout
     rows = pq.read_table(out).to_pylist()
-    assert len(rows) == 8  # 2 slopes x 1 mu_s x 2 mu_w, x 2 seeds
-    assert {(r["slope_deg"], r["mu_w"], r["seed"]) for r in rows} == {
-        (s, m, k) for s in (30.0, 20.0) for m in (1.0, 0.6) for k in (3, 4)
+    assert len(rows) == 16  # 2 slopes x 1 mu_s x 2 mu_w x 2 dropout rates, x 2 seeds
+    assert {(r["slope_deg"], r["mu_w"], r["dropout"], r["seed"]) for r in rows} == {
+        (s, m, p, k) for s in (30.0, 20.0) for m in (1.0, 0.6) for p in (0.0, 0.3) for k in (3, 4)
     }
-    row = next(r for r in rows if (r["slope_deg"], r["mu_w"], r["seed"]) == (20.0, 0.6, 4))
-    single = _run(
-        "run", "--controller", "baseline", "--seed", "4", "--laps", "1", "--slope", "20",
-        "--mu-w", "0.6", "--json",
-    )  # fmt: skip
-    assert single.returncode == 0, single.stderr
-    want = json.loads(single.stdout)
-    assert row["J_tot"] == pytest.approx(want["J_tot"], rel=1e-4)
-    assert row["sim_time_s"] == pytest.approx(want["sim_time_s"], abs=1e-3)
+
+    def run_alone(*flags):
+        flags = ("--seed", "4", "--laps", "1", "--slope", "20", "--mu-w", "0.6", *flags)
+        single = _run("run", "--controller", "baseline", *flags, "--json")
+        assert single.returncode == 0, single.stderr
+        return json.loads(single.stdout)
+
+    # each row is the single run of its terrain, rate and seed (the batch gathers its own)
+    plain, lossy = run_alone(), run_alone("--dropout", "0.3")
+    for rate, want in ((0.0, plain), (0.3, lossy)):
+        key = (20.0, 0.6, rate, 4)
+        row = next(r for r in rows if (r["slope_deg"], r["mu_w"], r["dropout"], r["seed"]) == key)
+        assert row["J_tot"] == pytest.approx(want["J_tot"], rel=1e-4)
+        assert row["sim_time_s"] == pytest.approx(want["sim_time_s"], abs=1e-3)
+        assert want["dropout"] == rate and (want["lost_readings"] > 100) == (rate > 0)
+    assert lossy["J_tot"] != pytest.approx(plain["J_tot"], rel=1e-4)
     # an existing file is not replaced without --force, and is left as it was
     before = out.read_bytes()
     again = _run("sweep", *args)
@@ -426,7 +434,7 @@ def test_sweep_writes_one_row_per_run_and_each_is_that_single_run(tmp_path):
     assert from_file.returncode == 0, from_file.stderr
     (run,) = json.loads(from_file.stdout)["runs"]
     assert (run["slope_deg"], run["mu_s"], run["mu_w"]) == (20.0, 5.0, 0.6)
-    assert run["J_tot"] == pytest.approx(want["J_tot"], rel=1e-4)
+    assert run["J_tot"] == pytest.approx(plain["J_tot"], rel=1e-4)
     config.write_text("[learner]\ninterval_floor = 0.05\n")
     refused = _run("sweep", *flags, "--config", str(config))
     assert refused.returncode == 2 and "learner.interval_floor" in refused.stderr

@@ -201,18 +201,20 @@ def sweep(
     return results, time.perf_counter() - start
 
 
-def terrain_grid(slopes_deg, mu_s, mu_w, c_s=None, c_w=None) -> list[dict]:
+def terrain_grid(slopes_deg, mu_s, mu_w, c_s=None, c_w=None, dropout=None) -> list[dict]:
     """Every combination of the slopes [deg] and friction coefficients, as dicts. The
     viscous ``c_s``, ``c_w`` [N s/m] (``docs/model.md`` section 2) join the grid where
     given; left out (``None``) they are tied to ``mu_s``, ``mu_w`` on every terrain (the
-    terrains of one sweep share one structure: all set or all tied)."""
+    terrains of one sweep share one structure: all set or all tied). ``dropout``: the
+    sensor's rates of lost readings (``SensorNoise.dropout``), a grid axis too where
+    given (left out: the scenario's)."""
     grid = [
         {"slope_deg": float(s), "mu_s": float(a), "mu_w": float(b)}
         for s in slopes_deg
         for a in mu_s
         for b in mu_w
     ]
-    for name, values in (("c_s", c_s), ("c_w", c_w)):
+    for name, values in (("c_s", c_s), ("c_w", c_w), ("dropout", dropout)):
         if values is not None:
             grid = [{**t, name: float(v)} for t in grid for v in values]
     return grid
@@ -276,6 +278,11 @@ def campaign(
             mu_s=t["mu_s"],
             mu_w=t["mu_w"],
             **{name: t[name] for name in ("c_s", "c_w") if name in t},
+            **(
+                {"noise": dataclasses.replace(base_scenario.noise, dropout=t["dropout"])}
+                if "dropout" in t
+                else {}
+            ),
         )
         for t in terrains
     ]
