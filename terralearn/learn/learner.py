@@ -1727,10 +1727,10 @@ class OnlineLearner(eqx.Module):
 
     def step(self, state, measurement, time, applied=None):
         """One control period from a raw pose ``measurement`` ``[x, y, psi]`` (NaN where a
-        reading is missing: the period is then no evidence for the learner, which still
-        acts on the estimator's prediction); ``applied``: what the rover actually held over
-        the period that ends now, where it may differ from the action returned at the
-        previous step (:meth:`Learner.step`)."""
+        reading is missing, or for a period the rover's loop missed: the period is then no
+        evidence for the learner, which still acts on the estimator's prediction);
+        ``applied``: what the rover actually held over the period that ends now, where it
+        may differ from the action returned at the previous step (:meth:`Learner.step`)."""
         est, learner_state = state
         est = jax.lax.cond(
             time == 0,
