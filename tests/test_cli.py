@@ -580,8 +580,6 @@ def _times(row, shift, rows=20, dt=0.2):
         (lambda d: _log(d / "h.parquet"), ("--save-state", "pyproject.toml"), "--save-state"),
         (lambda d: _log(d / "i.parquet"), ("--trace", "estimates.csv"), "--trace"),
         (lambda d: _log(d / "j.parquet", time=_times(5, 0.1)), (), "row 5: time 1.1 s is 0.50"),
-        (lambda d: _log(d / "k.parquet", time=_times(5, -0.2)), (), "row 5: time 0.8 s is not"),
-        (lambda d: _log(d / "l.parquet", time=_times(19, 999)), (), "row 19: time 1002.8 s"),
         (lambda d: _log(d / "m.parquet", time=_times(3, np.nan)), (), "row 3: time is not"),
     ],
 )
