@@ -160,8 +160,8 @@ def closed_loop(
         truth = carry.truth
         z = sensing.measure(noise_key, scenario.noise, truth)
         # a reading may be lost (not the first: the filter starts from it)
-        lost = sensing.drop(jax.random.fold_in(noise_key, 1), scenario.noise, z)
-        z = jnp.where(index > 0, lost, z)
+        dropped = sensing.drop(jax.random.fold_in(noise_key, 1), scenario.noise, z)
+        z = jnp.where(index > 0, dropped, z)
         est = jax.lax.cond(
             index == 0,
             lambda: carry.estimator,
