@@ -24,6 +24,22 @@ import jax.numpy as jnp
 import numpy as np
 from jax.custom_batching import custom_vmap
 
+#: the flat row axis is padded to a multiple of this many rows (when it has more)
+ROW_MULTIPLE = 16
+
+
+def padded_rows(rows: int) -> int:
+    """The row count the model runs at: ``rows`` rounded up to a multiple of
+    :data:`ROW_MULTIPLE` when above it. XLA's CPU kernels run the vector loop over whole
+    multiples of the vector width and the rest in a scalar tail that costs as much as many
+    vector rows: one 100-substep model call took 0.254 ms at 41 rows and 0.201 ms at the
+    same 41 padded to 48 (0.356 against 0.304 ms at 104 padded to 112; one core,
+    ``docs/learner.md`` section 12). Below the multiple the whole row axis is one short
+    loop, and padding it costs more than it saves."""
+    if rows <= ROW_MULTIPLE:
+        return rows
+    return -(-rows // ROW_MULTIPLE) * ROW_MULTIPLE
+
 
 def _is_array(x) -> bool:
     return isinstance(x, (jax.Array, np.ndarray, np.generic))
@@ -84,7 +100,15 @@ def _flat_call(fn, mask):
 
         row_values = [v for v, m in zip(values, mask, strict=True) if m]
         shared_values = [v for v, m in zip(values, mask, strict=True) if not m]
-        return jax.vmap(one, (0, None))(row_values, shared_values)
+        rows = row_values[0].shape[0]
+        padded = padded_rows(rows)
+        if padded != rows:  # copies of the first row fill the vector tail
+            row_values = [
+                jnp.concatenate([v, jnp.broadcast_to(v[:1], (padded - rows,) + v.shape[1:])])
+                for v in row_values
+            ]
+        out = jax.vmap(one, (0, None))(row_values, shared_values)
+        return out if padded == rows else jax.tree.map(lambda o: o[:rows], out)
 
     @call.def_vmap
     def rule(axis_size, in_batched, values):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from terralearn import Scenario
-from terralearn._batching import row_vmap
+from terralearn._batching import ROW_MULTIPLE, padded_rows, row_vmap
 from terralearn.learn import Learner, LearnerConfig
 
 
@@ -67,3 +67,29 @@ def test_pytree_outputs_and_mismatched_rows():
     np.testing.assert_array_equal(np.asarray(out["prod"]), 3.0)
     with pytest.raises(ValueError, match="row count"):
         f(jnp.ones(4), jnp.ones(5))
+
+
+def test_rows_are_padded_to_whole_vector_widths_above_one():
+    # the row count the model runs at: up to the next multiple of ROW_MULTIPLE, once above it
+    assert ROW_MULTIPLE == 16
+    assert [padded_rows(r) for r in (1, 12, 16, 17, 41, 48, 104, 112)] == [
+        1, 12, 16, 32, 48, 48, 112, 112,
+    ]  # fmt: skip
+
+
+def test_a_padded_call_computes_the_padded_rows_and_returns_only_the_real_ones():
+    # 41 rows (the default learner's first leg): the model runs on 48, the copies of the
+    # first row are dropped, and each real row is what the plain vmap gives for it
+    learner = Learner.for_scenario(Scenario.paper(), LearnerConfig())
+    ctx = learner.context
+    theta, states, actions = _rows((41,))
+    merged = jax.jit(lambda *r: row_vmap(learner.model.predict, (0, 0, 0, None))(*r, ctx))
+    plain = jax.jit(lambda *r: jax.vmap(learner.model.predict, (0, 0, 0, None))(*r, ctx))
+    text = merged.lower(theta, states, actions).as_text()
+    assert "48x6" in text or "6x48" in text  # the stepper's row axis is padded
+    a, b = np.asarray(merged(theta, states, actions)), np.asarray(plain(theta, states, actions))
+    assert a.shape == (41, 6) and np.all(np.isfinite(a))
+    np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+    # a row is its own: padding with other rows does not change it
+    np.testing.assert_allclose(a[:17], np.asarray(merged(theta[:17], states[:17], actions[:17])),
+                               rtol=1e-6, atol=1e-7)  # fmt: skip
