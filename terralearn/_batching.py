@@ -9,7 +9,10 @@ rows as one flat axis of ``B R`` (measured, ``docs/learner.md`` section 12). :fu
 is ``jax.vmap(fn, in_axes)`` whose batching rule (``jax.custom_batching.custom_vmap``)
 flattens each enclosing ``vmap`` into the row axis instead, so the stepper always sees one
 flat axis of rows. The numbers are those of ``jax.vmap``: the same elementwise arithmetic on
-the same values, in another order of loops.
+the same values, in another order of loops. The flat axis is padded to a multiple of
+:data:`ROW_MULTIPLE` rows (copies of the first row, dropped from the output) for the same
+reason: a row count off the vector width pays for a scalar tail even without an enclosing map
+(:func:`padded_rows`).
 
 Not differentiable in reverse mode (``custom_vmap`` is not); nothing in the learner's step
 differentiates through the model.

@@ -34,12 +34,14 @@ def atomic_write(path: str | Path, data: bytes) -> None:
         raise
 
 
-def checked_header(path, header, file_format: str, version: int, what: str) -> dict:
+def checked_header(path, header, file_format: str, version, what: str) -> dict:
     """``header`` (a saved file's decoded JSON header) if it names ``file_format`` at
-    ``version``; otherwise ``ValueError`` naming the file as not a ``what``."""
+    ``version`` (an int, or a tuple of the versions read); otherwise ``ValueError`` naming
+    the file as not a ``what``."""
     if not isinstance(header, dict) or header.get("format") != file_format:
         raise ValueError(f"{path}: not a {what}")
-    if header.get("version") != version:
+    versions = version if isinstance(version, tuple) else (version,)
+    if header.get("version") not in versions:
         raise ValueError(f"{path}: unsupported {what} version {header.get('version')}")
     return header
 
@@ -80,29 +82,24 @@ def read_log(path):
 MAX_GAP_PERIODS = 1000
 
 
-def log_on_grid(measurements, applied, times, dt, tolerance=0.25):
-    """The log's rows placed on the control period grid of its first row's time: each row
-    at period ``round((t - t_0) / dt)``, within ``tolerance`` periods of it. A period that
-    no row falls on (a dropped row) gets a missing measurement (NaN) and the action of the
-    row before it, which the actuators held until the next command. Returns
-    ``(measurements (N, 3), applied (N, 2), filled (N,) bool)`` with ``N`` the periods
-    from the first row to the last. ``ValueError`` naming the first row that is not
-    finite, off the grid, not a period after the row before it, or after a gap of more
-    than :data:`MAX_GAP_PERIODS`."""
+def _grid_index(times, dt, tolerance):
+    """Each row's control period, counted from row 0: row ``i`` lies
+    ``round((t_i - t_{i-1}) / dt)`` periods after row ``i - 1``, within ``tolerance``
+    periods of a whole number (so a clock that drifts from period to period, as a real
+    loop's does, stays on its own grid). ``ValueError`` as :func:`log_on_grid`."""
     times = np.asarray(times, float)
     bad = np.flatnonzero(~np.isfinite(times))
     if bad.size:
         raise ValueError(f"row {bad[0]}: time is not finite")
-    periods = (times - times[0]) / dt
-    index = np.rint(periods).astype(np.int64)
-    off = np.flatnonzero(np.abs(periods - index) > tolerance)
+    gaps = np.diff(times) / dt
+    steps = np.rint(gaps).astype(np.int64)
+    off = np.flatnonzero(np.abs(gaps - steps) > tolerance)
     if off.size:
-        i = off[0]
+        i = off[0] + 1
         raise ValueError(
-            f"row {i}: time {times[i]:g} s is {abs(periods[i] - index[i]):.2f} periods off the"
-            f" {dt:g} s control period grid of row 0 (at most {tolerance:g})"
+            f"row {i}: time {times[i]:g} s is {abs(gaps[i - 1] - steps[i - 1]):.2f} periods off"
+            f" the {dt:g} s control period grid of row {i - 1} (at most {tolerance:g})"
         )
-    steps = np.diff(index)
     back = np.flatnonzero(steps < 1)
     if back.size:
         i = back[0] + 1
@@ -117,6 +114,19 @@ def log_on_grid(measurements, applied, times, dt, tolerance=0.25):
             f"row {i}: time {times[i]:g} s is {steps[i - 1]} control periods after row"
             f" {i - 1} (at most {MAX_GAP_PERIODS}; split the log there)"
         )
+    return np.concatenate([[0], np.cumsum(steps)])
+
+
+def log_on_grid(measurements, applied, times, dt, tolerance=0.25):
+    """The log's rows placed on the control period grid: each row
+    ``round((t_i - t_{i-1}) / dt)`` periods after the row before it, within ``tolerance``
+    periods of a whole number. A period that no row falls on (a dropped row) gets a missing
+    measurement (NaN) and the action of the row before it, which the actuators held until
+    the next command. Returns ``(measurements (N, 3), applied (N, 2), filled (N,) bool)``
+    with ``N`` the periods from the first row to the last. ``ValueError`` naming the first
+    row that is not finite, off the grid, not a period after the row before it, or after a
+    gap of more than :data:`MAX_GAP_PERIODS`."""
+    index = _grid_index(times, dt, tolerance)
     n = int(index[-1]) + 1
     grid_z = np.full((n, 3), np.nan)
     grid_z[index] = measurements
@@ -125,3 +135,19 @@ def log_on_grid(measurements, applied, times, dt, tolerance=0.25):
     filled = np.ones(n, bool)
     filled[index] = False
     return grid_z, np.asarray(applied, float)[last_row], filled
+
+
+def period_durations(times, dt, tolerance=1e-6):
+    """Each control period's duration [s] by the log's clock, on the grid of
+    :func:`log_on_grid` (whose checks ``times`` must pass): for grid period ``k`` whose row
+    and the row before it are both in the log, ``t_k - t_{k-1}``; ``dt`` where either is
+    missing (that transition is no evidence anyway). ``None`` where every duration is
+    within ``tolerance`` (relative) of ``dt``: a log on the exact grid."""
+    times = np.asarray(times, float)
+    index = _grid_index(times, dt, 0.5)
+    durations = np.full(int(index[-1]) + 1, float(dt))
+    consecutive = np.flatnonzero(np.diff(index) == 1) + 1
+    durations[index[consecutive]] = times[consecutive] - times[consecutive - 1]
+    if np.all(np.abs(durations - dt) <= tolerance * dt):
+        return None
+    return durations

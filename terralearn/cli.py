@@ -85,6 +85,12 @@ def build_parser() -> argparse.ArgumentParser:
         " every reading arrives, Table 1)",
     )
     run.add_argument(
+        "--period-jitter",
+        type=_finite,
+        help="standard deviation of each control period's duration [ms], in [0, 50] (default 0:"
+        " every period lasts 200 ms); the rover's clock tells each period's duration",
+    )
+    run.add_argument(
         "--model",
         default="appendix",
         help="--controller ga: the dynamics model it learns: appendix (mu_s, mu_w; Eq. 21, the"
@@ -267,6 +273,10 @@ def _validate_run(args) -> None:
             raise UsageError(f"argument {flag}: must be >= 0, got {value}")
     if args.dropout is not None and not 0.0 <= args.dropout < 1.0:
         raise UsageError(f"argument --dropout: must be in [0, 1), got {args.dropout}")
+    if args.period_jitter is not None and not 0.0 <= args.period_jitter <= 50.0:
+        raise UsageError(
+            f"argument --period-jitter: must be in [0, 50] ms, got {args.period_jitter}"
+        )
     _validate_model(args)
     if args.known_friction and args.controller != "ga":
         raise UsageError("argument --known-friction: only with --controller ga")
@@ -374,7 +384,7 @@ def _enable_compilation_cache() -> None:
 def _scenario(args, base=None):
     """``base`` (the configuration's scenario; default the paper's) with the terrain of
     ``--slope``, ``--mu-s``, ``--mu-w``, ``--c-s`` and ``--c-w``, and the sensor's
-    ``--dropout`` (``terralearn run``)."""
+    ``--dropout`` and the control loop's ``--period-jitter`` (``terralearn run``)."""
     if base is None:
         from .scenario import Scenario
 
@@ -393,6 +403,8 @@ def _scenario(args, base=None):
         import dataclasses
 
         changes["noise"] = dataclasses.replace(base.noise, dropout=args.dropout)
+    if getattr(args, "period_jitter", None) is not None:
+        changes["period_jitter"] = args.period_jitter / 1e3
     return base.replace(**changes)
 
 
@@ -434,6 +446,7 @@ def _run(args) -> dict:
     measured = np.all(np.isfinite(np.asarray(trace.measurement)), axis=1)
     out["dropout"] = float(scenario.noise.dropout)
     out["lost_readings"] = int(np.sum(np.asarray(trace.active) & ~measured))
+    out["period_jitter_ms"] = float(scenario.period_jitter) * 1e3
     if args.trace is not None:
         from .experiment.traces import trace_table, write_parquet
 
@@ -539,6 +552,8 @@ def _terrain_text(out: dict) -> str:
             text += f" {c}={out[c]:g}"
     if out.get("dropout"):
         text += f" dropout={out['dropout']:g} ({out['lost_readings']} readings lost)"
+    if out.get("period_jitter_ms"):
+        text += f" period jitter={out['period_jitter_ms']:g} ms"
     return text
 
 
@@ -917,7 +932,7 @@ def _identify(args) -> int:
     _validate_outputs(args)
     import numpy as np
 
-    from ._io import log_on_grid, read_log
+    from ._io import log_on_grid, period_durations, read_log
 
     try:  # read and checked before JAX loads
         measurements, applied, times = read_log(args.log)
@@ -935,6 +950,7 @@ def _identify(args) -> int:
     learner_config = _learner_config(args, config)
     dt = float(scenario.dt)
     filled = np.zeros(rows, bool)
+    durations = None
     if times is not None:
         bad = np.flatnonzero(~np.isfinite(times))
         if bad.size:
@@ -949,6 +965,8 @@ def _identify(args) -> int:
             measurements, applied, filled = log_on_grid(measurements, applied, times, dt)
         except ValueError as error:
             raise UsageError(f"argument log: {error}") from None
+        # the rover's clock: each period's own duration, where its loop did not keep dt
+        durations = period_durations(times, dt)
     periods = measurements.shape[0]
     measured = np.all(np.isfinite(measurements), axis=1)
     _enable_compilation_cache()
@@ -962,7 +980,13 @@ def _identify(args) -> int:
     model = FrictionModel() if args.model == "appendix" else ViscousCoulombModel()
     start = clock.perf_counter()
     online, state, history = identify_log(
-        scenario, measurements, applied, learner_config, model, jax.random.key(args.seed)
+        scenario,
+        measurements,
+        applied,
+        learner_config,
+        model,
+        jax.random.key(args.seed),
+        durations,
     )
     history = jax.tree.map(np.asarray, history)
     estimates = jax.tree.map(np.asarray, online.learner.estimates(state[1]))
@@ -973,6 +997,8 @@ def _identify(args) -> int:
         "periods": periods,
         "missing_periods": int(np.sum(~measured)),
         "dropped_rows": int(np.sum(filled)),
+        # the spread of the periods by the log's clock (0: every period dt)
+        "period_jitter_ms": 0.0 if durations is None else float(np.std(durations - dt)) * 1e3,
         "duration_s": periods * dt,
         "slope_deg": scenario.terrain.slope_deg,
         "model": args.model,

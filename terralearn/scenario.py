@@ -43,6 +43,12 @@ class Scenario(eqx.Module):
         rest, heading up the slope along the track (Section IV.A: "consistently displaced
         from the reference trajectory").
     stepper : the truth time-stepper (static settings).
+    period_jitter : standard deviation [s] of each control period's duration about ``dt``:
+        a rover's control loop does not keep its period exactly. Period ``k`` lasts
+        ``dt + e_k``, ``e_k ~ N(0, period_jitter^2)`` independently, clipped to
+        ``+-dt / 2``; the measurement that ends it is taken then, and the rover's clock
+        tells the estimator and the controller its duration (``docs/model.md`` section 7).
+        Not in the paper (0, the default: every period lasts ``dt``).
     """
 
     vehicle: Vehicle = eqx.field(default_factory=Vehicle)
@@ -58,6 +64,15 @@ class Scenario(eqx.Module):
         default_factory=lambda: jnp.array([2.3, 0.0, 0.0, 0.0, math.pi / 2, 0.0])
     )
     stepper: MoreauStepper = eqx.field(default_factory=MoreauStepper)
+    period_jitter: float | Float[Array, ""] = 0.0
+
+    @property
+    def jittered(self) -> bool:
+        """Whether the control periods vary (static: ``period_jitter`` traced, or a
+        nonzero number). The closed loop then tracks its clock and tells each period's
+        duration; with 0 as a number it runs the fixed-period loop."""
+        jitter = self.period_jitter
+        return not (isinstance(jitter, (int, float)) and jitter == 0)
 
     @classmethod
     def paper(cls) -> Scenario:
@@ -70,7 +85,8 @@ class Scenario(eqx.Module):
 
     def traced_terrain(self) -> Scenario:
         """A copy with the base terrain's values (``slope``, ``mu_s``, ``mu_w``, and ``c_s``,
-        ``c_w`` where set) and the sensor's ``dropout`` as float32 arrays. Under
+        ``c_w`` where set), the sensor's ``dropout`` and a nonzero ``period_jitter`` as
+        float32 arrays. Under
         :func:`equinox.filter_jit` a Python float is a constant of the compiled program,
         so every new terrain compiles the closed loop again (a learner's: about half a
         minute on two cores); as arrays they are traced, and a run on another terrain is
@@ -88,9 +104,13 @@ class Scenario(eqx.Module):
             **viscous,
         )
         # the sensor's dropout rate too: a run with lost readings is the same program
-        return traced.replace(
+        traced = traced.replace(
             noise=dataclasses.replace(self.noise, dropout=jnp.float32(self.noise.dropout))
         )
+        # and a nonzero period jitter (0 stays the fixed-period loop's number: ``jittered``)
+        if self.jittered:
+            traced = traced.replace(period_jitter=jnp.float32(self.period_jitter))
+        return traced
 
     def replace(self, **changes) -> Scenario:
         """A copy with top-level fields or the shortcuts ``slope`` [rad], ``mu_s``,

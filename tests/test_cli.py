@@ -27,6 +27,8 @@ def _run(*args):
         (["--mu-w", "nan"], "--mu-w"),
         (["--dropout", "1"], "--dropout"),
         (["--dropout", "-0.1"], "--dropout"),
+        (["--period-jitter", "-1"], "--period-jitter"),
+        (["--period-jitter", "60"], "--period-jitter"),
         (["--controller", "nn", "--network", "/nonexistent/net.eqx"], "--network"),
         (["--controller", "baseline", "--network", "x.eqx"], "--network"),
         (["--controller", "nn", "--save-network", "/nonexistent/dir/net.eqx"], "--save-network"),
@@ -520,6 +522,7 @@ def test_sweep_of_the_separated_friction_model():
         ("[learner]\nwindw = 3\n", ("--controller", "ga"), "learner.windw"),
         ("[scenario]\nslope_deg = 75.0\n", (), "scenario.slope_deg"),
         ("[scenario.noise]\ndropout = 1.0\n", (), "scenario.noise.dropout: must be < 1"),
+        ("[scenario]\nperiod_jitter = 0.06\n", (), "scenario.period_jitter: must be <= dt / 4"),
         ("[learner]\nwindow = 30\n", ("--controller", "ga", "--learner", "paper"), "--learner"),
     ],
 )
@@ -662,3 +665,27 @@ def test_identify_places_a_log_with_dropped_rows_on_the_control_period_grid(
     low, high = out["mu_w_ci"]
     assert out["mu_w_identifiable"] and low <= 0.6 <= high
     assert out["mu_w_hat"] == pytest.approx(0.6, rel=0.05)
+
+
+def test_identify_takes_each_period_from_the_logs_clock(tmp_path, capsys):
+    # a baseline drive on the icy terrain whose control loop kept its 0.2 s only to 10 ms
+    # (1 sigma): by its time column the replay integrates each period over its own duration
+    # and learns mu_w as from a loop on the grid; without the column (every period 0.2 s)
+    # the same log's mu_w is further off
+    import pyarrow.parquet as pq
+
+    log = tmp_path / "jittery.parquet"
+    terrain = ("--slope", "20", "--mu-s", "3", "--mu-w", "0.6", "--laps", "2")
+    proc = _run("run", *terrain, "--period-jitter", "10", "--trace", str(log), "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["period_jitter_ms"] == 10.0
+    told = _identify_here(capsys, log)
+    assert told["period_jitter_ms"] == pytest.approx(10.0, rel=0.2)
+    low, high = told["mu_w_ci"]
+    assert told["mu_w_identifiable"] and low <= 0.6 <= high
+    assert told["mu_w_hat"] == pytest.approx(0.6, rel=0.01)
+    untimed = tmp_path / "untimed.parquet"
+    pq.write_table(pq.read_table(log).drop(["time"]), untimed)
+    nominal = _identify_here(capsys, untimed)
+    assert nominal["period_jitter_ms"] == 0.0
+    assert abs(nominal["mu_w_hat"] - 0.6) > abs(told["mu_w_hat"] - 0.6)

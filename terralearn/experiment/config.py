@@ -78,7 +78,7 @@ class ExperimentConfig:
         }
 
 
-_SCENARIO_SCALARS = ("gravity", "dt", "desired_speed", "look_ahead")
+_SCENARIO_SCALARS = ("gravity", "dt", "desired_speed", "look_ahead", "period_jitter")
 _SCENARIO_TABLES = ("vehicle", "noise", "estimator", "stepper")
 #: keys that must be strictly positive (everything else numeric: >= 0)
 _POSITIVE = {
@@ -227,6 +227,11 @@ def _scenario(table: dict) -> Scenario:
             changes[key] = _check_number(full, value, 0.0)
         else:
             changes[key] = _replace(full, getattr(scenario, key), value)
+    dt = float(changes.get("dt", scenario.dt))
+    jitter = float(changes.get("period_jitter", 0.0))
+    if jitter > dt / 4:
+        # the periods are clipped at dt / 2 from dt: a wider spread is not what it says
+        raise ConfigError(f"scenario.period_jitter: must be <= dt / 4 = {dt / 4:g} s, got {jitter}")
     return scenario.replace(**changes)
 
 

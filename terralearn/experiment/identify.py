@@ -34,14 +34,15 @@ __all__ = ["LOG_COLUMNS", "identify_log", "read_log"]
 
 
 @eqx.filter_jit
-def _replay(online, key, measurements, held, times, count):
+def _replay(online, key, measurements, held, times, count, periods=None):
     """The online step over the first ``count`` rows (a traced count: one compilation per
     padded length, not per log); the state after them and the estimates after each row
-    (the rows past ``count`` repeat the last)."""
+    (the rows past ``count`` repeat the last). ``periods``: each row's period [s]."""
 
     def body(state, k):
         def go(state):
-            state, _, info = online.step(state, measurements[k], times[k], held[k])
+            period = None if periods is None else periods[k]
+            state, _, info = online.step(state, measurements[k], times[k], held[k], period)
             return state, info.estimates
 
         def stay(state):
@@ -65,6 +66,7 @@ def identify_log(
     config: LearnerConfig | None = None,
     model=None,
     key=None,
+    periods=None,
 ):
     """Replay ``measurements`` ``(T, 3)`` (``[x, y, psi]`` per control period of
     ``scenario.dt``; NaN where a reading is missing) and ``applied`` ``(T, 2)`` (``[phi,
@@ -74,7 +76,9 @@ def identify_log(
     estimates)``: the :class:`~terralearn.learn.OnlineLearner`, its state after the last
     row (what :meth:`~terralearn.learn.OnlineLearner.save` writes) and the learner's
     :class:`~terralearn.learn.learner.Estimates` after each row, ``(T, D)`` per field
-    (the last row's are the state's)."""
+    (the last row's are the state's). ``periods`` ``(T,)``: the duration [s] of the period
+    that ends at each row, by the rover's clock, where its loop did not keep ``dt``
+    (:meth:`~terralearn.learn.OnlineLearner.step`; ``None``: every period ``dt``)."""
     measurements = np.asarray(measurements, np.float32)
     applied = np.asarray(applied, np.float32)
     if measurements.ndim != 2 or measurements.shape[1] != 3:
@@ -96,5 +100,12 @@ def identify_log(
     held = np.full((size, 2), np.nan, np.float32)
     held[1:rows] = applied[:-1]
     times = np.arange(size, dtype=np.float32) * np.float32(scenario.dt)
-    state, estimates = _replay(online, key, padded_z, held, times, jnp.int32(rows))
+    padded_periods = None
+    if periods is not None:
+        periods = np.asarray(periods, np.float32)
+        if periods.shape != (rows,):
+            raise ValueError(f"periods: shape {periods.shape}; must be ({rows},)")
+        padded_periods = np.full(size, np.float32(scenario.dt), np.float32)
+        padded_periods[:rows] = periods
+    state, estimates = _replay(online, key, padded_z, held, times, jnp.int32(rows), padded_periods)
     return online, state, jax.tree.map(lambda x: x[:rows], estimates)

@@ -17,7 +17,8 @@ from .run import summary, timed_simulate
 
 
 def online_step_timer(controller, scenario: Scenario):
-    """``timer(key, measurements) -> (times, actions)``: :func:`online_step_times` for one
+    """``timer(key, measurements[, periods, clock]) -> (times, actions)``:
+    :func:`online_step_times` for one
     controller, with its step compiled once for all the runs it times (a new
     ``compiled_step()`` per run would trace, lower and load the whole step again: seconds
     per seed in ``terralearn reproduce``)."""
@@ -26,18 +27,23 @@ def online_step_timer(controller, scenario: Scenario):
     init = jax.jit(lambda key, measurement: online.init(key, measurement))
     dt = float(scenario.dt)
 
-    def timer(key, measurements):
+    def timer(key, measurements, periods=None, clock=None):
+        """``(times, actions)`` over ``measurements``; ``periods`` and ``clock`` [s]: each
+        step's period and time, where the run's periods varied (default: ``dt``, ``k dt``)."""
         state = init(key, measurements[0])
+        told = None if periods is None else np.float32(dt)  # the signature the steps take
         # compile (init's state has the types a step returns, so one signature; the second
         # warm-up call checks that nothing is left to compile before anything is timed)
         # (the time goes in as a NumPy float32, as a rover's clock reading would: cheaper
         # to pass than a new jax array each period)
-        warm, _, _ = step(state, measurements[0], np.float32(0.0))
-        jax.block_until_ready(step(warm, measurements[0], np.float32(0.2)))
+        warm, _, _ = step(state, measurements[0], np.float32(0.0), None, told)
+        jax.block_until_ready(step(warm, measurements[0], np.float32(0.2), None, told))
         times, actions = [], []
         for k, z in enumerate(measurements):
+            now = np.float32(k * dt if clock is None else clock[k])
+            period = None if periods is None else np.float32(periods[k])
             start = time.perf_counter()
-            state, action, _ = step(state, z, np.float32(k * dt))
+            state, action, _ = step(state, z, now, None, period)
             action = jax.block_until_ready(action)
             times.append(time.perf_counter() - start)
             actions.append(np.asarray(action))
@@ -172,7 +178,10 @@ def learner_online_summary(
     trace = result.trace
     n = int(np.sum(np.asarray(trace.active)))
     timer = timer or online_step_timer(learner, scenario)
-    step_times, actions = timer(jax.random.key(seed), trace.measurement[: n + 1])
+    told = {}
+    if scenario.jittered:  # the rover's clock, as the batch run was told it
+        told = {"periods": np.asarray(trace.period), "clock": np.asarray(trace.time)}
+    step_times, actions = timer(jax.random.key(seed), trace.measurement[: n + 1], **told)
     # agreement to float rounding; a GA tie-break can amplify it later (docs/learner.md)
     diff = np.abs(actions - np.asarray(trace.action[: n + 1])).max(axis=1)
     return {

@@ -9,7 +9,9 @@ A controller is any object with the two pure methods
 where ``info`` is a pytree with an integer field ``acted`` (who produced the action, 0:
 baseline, 1: learned policy); the whole ``info`` is recorded in the trace. A controller
 whose class sets ``takes_measured = True`` (the learner) gets ``measured=`` too: whether
-this period's pose reading arrived (``SensorNoise.dropout`` loses some).
+this period's pose reading arrived (``SensorNoise.dropout`` loses some); one that sets
+``takes_period = True`` gets ``period=`` where the periods vary (``Scenario.period_jitter``):
+the duration of the period that ended with this measurement, by the rover's clock.
 :class:`PolicyController` wraps a stateless ``policy(params, observation)``.
 The whole loop is compiled, and jits and vmaps over seeds and scenarios. It stops one
 step after the lap target is reached (a ``jax.lax.while_loop`` over preallocated trace
@@ -59,16 +61,19 @@ class PolicyController(eqx.Module):
 
 class Trace(eqx.Module):
     """Per-step record of a closed-loop run; the leading axis is the control step ``k``
-    at time ``t_k = k dt``. Contacts are ordered (rear b1, rear b2, front w1, front w2).
+    at time ``t_k`` (``k dt`` where every period lasts ``dt``). Contacts are ordered (rear
+    b1, rear b2, front w1, front w2).
 
     Attributes
     ----------
     time : ``t_k`` [s].
+    period : the duration of the period that ended at ``t_k`` [s]: ``dt``, or the rover's
+        clock's where the periods vary (``Scenario.period_jitter``); ``dt`` at ``k = 0``.
     truth : true state at ``t_k``.
     measurement : pose measurement at ``t_k`` (``[x, y, psi]``).
     estimate : state estimate after the measurement at ``t_k``.
     reference : track point nearest the true position [m].
-    action : applied action over ``[t_k, t_k + dt)`` after actuator limits.
+    action : applied action over ``[t_k, t_{k+1})`` after actuator limits.
     distance : signed true distance to the track [m] (``r^{T/b}`` of Eq. 13).
     speed_error : true ``V_d - V . b1`` [m/s].
     acted : who produced the action (0 baseline, 1 learned policy).
@@ -81,6 +86,7 @@ class Trace(eqx.Module):
     """
 
     time: Float[Array, " T"]
+    period: Float[Array, " T"]
     truth: Float[Array, "T 6"]
     measurement: Float[Array, "T 3"]
     estimate: Float[Array, "T 6"]
@@ -103,12 +109,20 @@ def _takes_measured(controller) -> bool:
     return bool(getattr(controller, "takes_measured", False))
 
 
+def _takes_period(controller) -> bool:
+    """Whether ``controller.step`` takes ``period`` (a learner: the duration of the period
+    that ended, told where the periods vary)."""
+    return bool(getattr(controller, "takes_period", False))
+
+
 class _Carry(eqx.Module):
     truth: Array
     estimator: sensing.EstimatorState
     controller: object
     arc: Array
     travelled: Array
+    clock: Array  # the time of the next measurement [s] (jittered periods)
+    period: Array  # the duration of the period that ends with it [s]
 
 
 def closed_loop(
@@ -152,11 +166,17 @@ def closed_loop(
         controller=controller.init(key_controller, make_observation(est0.mean)),
         arc=nearest(track, truth0[:2]).arc,
         travelled=jnp.zeros((), float),
+        clock=jnp.zeros((), float),
+        period=dt,
     )
+    jittered = scenario.jittered
 
     def body(carry: _Carry, inputs):
         index, noise_key = inputs
-        time = index * dt
+        # with jittered periods the measurement is taken at the clock's time, and the
+        # period that ended with it lasted ``carry.period``; the next one is drawn here
+        time = carry.clock if jittered else index * dt
+        elapsed = carry.period if jittered else dt
         truth = carry.truth
         z = sensing.measure(noise_key, scenario.noise, truth)
         # a reading may be lost (not the first: the filter starts from it)
@@ -165,14 +185,20 @@ def closed_loop(
         est = jax.lax.cond(
             index == 0,
             lambda: carry.estimator,
-            lambda: sensing.update(scenario.estimator, carry.estimator, z, dt),
+            lambda: sensing.update(scenario.estimator, carry.estimator, z, elapsed),
         )
         obs = make_observation(est.mean)
         # a learner takes no evidence from a period whose reading was lost
         told = {"measured": jnp.all(jnp.isfinite(z))} if _takes_measured(controller) else {}
+        if jittered and _takes_period(controller):
+            told["period"] = elapsed
         controller_state, action, info = controller.step(carry.controller, obs, time, **told)
         action = scenario.vehicle.clip_action(action)
-        new_truth, contact = scenario.stepper.step(physics, truth, action, time, dt)
+        duration = dt
+        if jittered:
+            e = scenario.period_jitter * jax.random.normal(jax.random.fold_in(noise_key, 2))
+            duration = dt + jnp.clip(e, -0.5 * dt, 0.5 * dt)
+        new_truth, contact = scenario.stepper.step(physics, truth, action, time, duration)
 
         near = nearest(track, truth[:2])
         psi = truth[4]
@@ -181,6 +207,7 @@ def closed_loop(
         active = travelled < laps * track.length
         record = Trace(
             time=time,
+            period=jnp.asarray(elapsed, float),
             truth=truth,
             measurement=z,
             estimate=est.mean,
@@ -202,6 +229,8 @@ def closed_loop(
             controller=controller_state,
             arc=near.arc,
             travelled=travelled,
+            clock=time + duration,
+            period=jnp.asarray(duration, float),
         )
         return new_carry, record
 

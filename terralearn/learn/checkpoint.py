@@ -28,7 +28,11 @@ import numpy as np
 from .._io import atomic_write, checked_header
 
 FORMAT = "terralearn-learner-state"
-VERSION = 1
+#: 2: the learner's state holds each step's period (``LearnerState.periods``); a version 1
+#: file (saved before it) is read with every period ``dt``, which it was
+VERSION = 2
+#: what a file of each older version lacks: leaves (by path) filled with the nominal period
+_ADDED = {1: ("[1].periods",)}
 
 
 def _is_key(x) -> bool:
@@ -114,7 +118,8 @@ def read_header(path: str | Path) -> dict:
             header = json.loads(archive["header"].tobytes())
     except (OSError, ValueError, KeyError, zipfile.BadZipFile, UnicodeDecodeError) as error:
         raise ValueError(f"{path}: not a terralearn learner state ({error})") from None
-    return checked_header(path, header, FORMAT, VERSION, "terralearn learner state")
+    versions = (VERSION, *_ADDED)
+    return checked_header(path, header, FORMAT, versions, "terralearn learner state")
 
 
 def describe(header: dict) -> str:
@@ -171,7 +176,8 @@ def load(path: str | Path, online):
         )
     measurement = jnp.zeros(3)  # only the state's layout is wanted: nothing runs
     like = jax.eval_shape(online.init, jax.random.key(0), measurement)
-    expected = layout(like)
+    added = _ADDED.get(header["version"], ())
+    expected = [entry for entry in layout(like) if entry[0] not in added]
     if len(header["layout"]) != len(expected):
         raise ValueError(
             f"{path}: saved for another learner layout: {len(header['layout'])} arrays in the"
@@ -184,12 +190,17 @@ def load(path: str | Path, online):
                 f" here, {saved[2]}{saved[1]} in the file"
             )
     structs, treedef = jax.tree.flatten(like)
+    paths = [entry[0] for entry in layout(like)]
     impls = iter(header["key_impls"])
     leaves = []
+    saved = iter(range(len(header["layout"])))
     try:
         with np.load(path, allow_pickle=False) as archive:
-            for i, struct in enumerate(structs):
-                data = archive[f"leaf_{i}"]
+            for struct, leaf_path in zip(structs, paths, strict=True):
+                if leaf_path in added:  # not in an older file: what it was then
+                    leaves.append(jnp.full(struct.shape, online.scenario.dt, struct.dtype))
+                    continue
+                data = archive[f"leaf_{next(saved)}"]
                 if _is_key(struct):
                     leaves.append(jax.random.wrap_key_data(jnp.asarray(data), impl=next(impls)))
                 else:

@@ -5,6 +5,7 @@ All are pure and vmapped over population members by the learner. Fitness is mini
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
@@ -27,14 +28,19 @@ def state_error(predicted, target) -> Float[Array, "6"]:
     return e.at[4].set(wrap_angle(e[4]))
 
 
-def paper_dynamics_fitness(model, context, theta, start, actions, target, weights):
+def paper_dynamics_fitness(model, context, theta, start, actions, target, weights, periods=None):
     """Eqs. 3-4: propagate from the estimate ``m`` steps back with the applied actions
-    ``(m, 2)`` and compare with the current estimate, ``Q = w_s . |s_k - s_hat_k|^2``."""
+    ``(m, 2)`` and compare with the current estimate, ``Q = w_s . |s_k - s_hat_k|^2``.
+    ``periods`` ``(m,)``: each step's own duration [s] (default: ``context.dt``)."""
 
-    def body(state, action):
-        return model.predict(theta, state, action, context), None
+    def body(state, inputs):
+        action, period = inputs
+        if period is None:
+            return model.predict(theta, state, action, context), None
+        timed = eqx.tree_at(lambda c: c.dt, context, period)
+        return model.predict(theta, state, action, timed), None
 
-    predicted, _ = jax.lax.scan(body, start, actions)
+    predicted, _ = jax.lax.scan(body, start, (actions, periods))
     return state_fitness(predicted, target, weights)
 
 

@@ -316,6 +316,7 @@ class LearnerState(eqx.Module):
     poses: Float[Array, "H 3"]  # estimated poses, oldest first
     velocities: Float[Array, "H 3"]  # model-based [vx, vy, omega]
     actions: Float[Array, "H 2"]  # applied actions (after actuator limits)
+    periods: Float[Array, " H"]  # the duration [s] of the period that ended at each step
     features: Float[Array, "H F"]  # policy features at each step
     valid: Bool[Array, " H"]
     estimate_history: Float[Array, "H 6"]  # the estimator's full states
@@ -557,6 +558,8 @@ class Learner(eqx.Module):
     prior_evidence: bool = eqx.field(static=True)
     #: ``step`` takes ``measured`` (the closed loop and :class:`OnlineLearner` pass it)
     takes_measured = True
+    #: ``step`` takes ``period`` (the closed loop passes it where the periods vary)
+    takes_period = True
 
     @classmethod
     def for_scenario(
@@ -749,6 +752,7 @@ class Learner(eqx.Module):
             poses=jnp.zeros((H, 3)),
             velocities=jnp.zeros((H, 3)),
             actions=jnp.zeros((H, 2)),
+            periods=jnp.full((H,), self.context.dt, float),
             features=jnp.zeros((H, features.shape[0])),
             valid=jnp.zeros((H,), bool),
             estimate_history=jnp.zeros((H, 6)),
@@ -927,7 +931,13 @@ class Learner(eqx.Module):
 
     # ------------------------------------------------------------------ step
     def step(
-        self, state: LearnerState, observation: Observation, time, applied=None, measured=None
+        self,
+        state: LearnerState,
+        observation: Observation,
+        time,
+        applied=None,
+        measured=None,
+        period=None,
     ):
         """One control period; returns ``(state, action, info)``.
 
@@ -944,9 +954,19 @@ class Learner(eqx.Module):
         An unmeasured period is no evidence: no transition into or out of it enters
         either fitness, the evidence, the chains or the inverse model (the estimator's
         extrapolation is not the rover's motion). ``None``: measured.
+
+        ``period``: the duration [s] of the period that ends with this observation, where
+        the rover's control loop does not keep the nominal period ``dt`` exactly (its
+        clock's time between the two measurements). Every prediction of a transition of
+        the fitness functions, the evidence and the chains then integrates the model over
+        that transition's own period (``docs/learner.md`` section 10); the control
+        rollouts, which look ahead, use ``dt``. A non-finite or non-positive period counts
+        as ``dt``. ``None`` (the default; the closed loop's unless its periods vary): every
+        period is ``dt``, and the model's calls are those of a learner that knows no other.
         """
         c = self.config
         ctx = self.context
+        timed = period is not None  # static: the model calls take a period per row
         estimate = observation.state
         pose = estimate[jnp.array([0, 1, 4])]
 
@@ -957,6 +977,10 @@ class Learner(eqx.Module):
         measured = jnp.ones((), bool) if measured is None else jnp.asarray(measured, bool)
         valid = _shift(state.valid, measured)
         history = _shift(state.estimate_history, estimate)
+        if timed:
+            period = jnp.asarray(period, float)
+            period = jnp.where(jnp.isfinite(period) & (period > 0), period, ctx.dt)
+        periods = _shift(state.periods, period if timed else jnp.asarray(ctx.dt, float))
         # transitions j-1 -> j exist where both ends are valid
         starts = jnp.concatenate(
             [poses[:-1, :2], velocities[:-1, :2], poses[:-1, 2:], velocities[:-1, 2:]], axis=1
@@ -984,6 +1008,7 @@ class Learner(eqx.Module):
             held = ctx.vehicle.clip_action(jnp.where(jnp.isfinite(held), held, actions[-1]))
             actions = actions.at[-1].set(held)
         applied_to = actions[1:]  # action applied at step j-1, aligned with transitions
+        periods_to = periods[1:]  # and the period it was held for
 
         W = c.window
         key, key_d, key_c, key_r = jax.random.split(state.key, 4)
@@ -1035,7 +1060,21 @@ class Learner(eqx.Module):
         K1 = self.chain_count + 1
         # rows of every enclosing vmap (a batch of rovers) merge into the model call's row
         # axis: one flat axis vectorises on the CPU where (rovers, rows) does not
-        predict = row_vmap(self.model.predict, (0, 0, 0, None))
+        plain_predict = row_vmap(self.model.predict, (0, 0, 0, None))
+
+        def timed_row(theta, start, action, duration):
+            return self.model.predict(
+                theta, start, action, eqx.tree_at(lambda cx: cx.dt, ctx, duration)
+            )
+
+        timed_predict = row_vmap(timed_row, (0, 0, 0, 0))
+
+        def predict(thetas, starts, acts, durations):
+            """The model over rows, each over its own period where ``timed``."""
+            if timed:
+                return timed_predict(thetas, starts, acts, durations)
+            return plain_predict(thetas, starts, acts, ctx)
+
         chain_valid = valid[-W - 2 : -2]
         # the chain starts from the estimated poses with the learner's model-based
         # velocities (each the best model's prediction at its step)
@@ -1062,7 +1101,7 @@ class Learner(eqx.Module):
                 thetas,
                 tile(chain_starts[-W - 2 : -2], chain_starts[-3]),
                 tile(applied_to[-W - 1 : -1], applied_to[-2]),
-                ctx,
+                tile(periods_to[-W - 1 : -1], periods_to[-2]),
             )
             second_start = tile(starts[-W:], starts[-1])
             chain_ok = tile(chain_valid, chain_valid[-1])
@@ -1072,16 +1111,16 @@ class Learner(eqx.Module):
                 second_start,
             )
             second_acts = tile(applied_to[-W:], applied_to[-1])
+            second_periods = tile(periods_to[-W:], periods_to[-1])
             if single is None:
-                return predict(thetas, second_start, second_acts, ctx)
+                return predict(thetas, second_start, second_acts, second_periods)
             single_thetas, single_starts = single
+            n_single = single_thetas.shape[0]
             out = predict(
                 jnp.concatenate([thetas, single_thetas]),
                 jnp.concatenate([second_start, single_starts]),
-                jnp.concatenate(
-                    [second_acts, jnp.repeat(applied_to[-1][None], single_thetas.shape[0], 0)]
-                ),
-                ctx,
+                jnp.concatenate([second_acts, jnp.repeat(applied_to[-1][None], n_single, 0)]),
+                jnp.concatenate([second_periods, jnp.repeat(periods_to[-1], n_single)]),
             )
             return out[: thetas.shape[0]], out[thetas.shape[0] :]
 
@@ -1098,6 +1137,7 @@ class Learner(eqx.Module):
                         applied_to[-m:],
                         estimate,
                         c.state_weights,
+                        periods_to[-m:] if timed else None,
                     )
                     return jnp.where(jnp.all(valid[-1 - m :]), q, 0.0)
 
@@ -1153,11 +1193,17 @@ class Learner(eqx.Module):
                     jnp.repeat(applied_to[-1][None], 2 * n_probe, 0),
                 ]
             )
-            out = predict(thetas, rows, acts, ctx)
+            durations = jnp.concatenate(
+                [jnp.repeat(periods_to[-m], P), jnp.repeat(periods_to[-1], 2 * n_probe)]
+            )
+            out = predict(thetas, rows, acts, durations)
             member_state = out[:P]
             for i in range(1, m):
                 member_state = predict(
-                    members, member_state, jnp.repeat(applied_to[i - m][None], P, 0), ctx
+                    members,
+                    member_state,
+                    jnp.repeat(applied_to[i - m][None], P, 0),
+                    jnp.repeat(periods_to[i - m], P),
                 )
             q = jax.vmap(fit.state_fitness, (0, None, None))(
                 member_state, estimate, c.state_weights
@@ -1585,6 +1631,7 @@ class Learner(eqx.Module):
             poses=poses,
             velocities=velocities,
             actions=new_actions,
+            periods=periods,
             features=features,
             valid=valid,
             estimate_history=history,
@@ -1678,8 +1725,8 @@ class OnlineLearner(eqx.Module):
         dynamic, static = eqx.partition(self, eqx.is_array)
 
         @jax.jit
-        def step(state, measurement, time, applied=None):
-            return eqx.combine(dynamic, static).step(state, measurement, time, applied)
+        def step(state, measurement, time, applied=None, period=None):
+            return eqx.combine(dynamic, static).step(state, measurement, time, applied, period)
 
         return step
 
@@ -1725,17 +1772,24 @@ class OnlineLearner(eqx.Module):
             sc.vehicle.cg_to_rear,
         )
 
-    def step(self, state, measurement, time, applied=None):
+    def step(self, state, measurement, time, applied=None, period=None):
         """One control period from a raw pose ``measurement`` ``[x, y, psi]`` (NaN where a
         reading is missing, or for a period the rover's loop missed: the period is then no
         evidence for the learner, which still acts on the estimator's prediction);
         ``applied``: what the rover actually held over the period that ends now, where it
-        may differ from the action returned at the previous step (:meth:`Learner.step`)."""
+        may differ from the action returned at the previous step (:meth:`Learner.step`);
+        ``period``: that period's duration [s] by the rover's clock, where its loop does not
+        keep ``scenario.dt`` exactly (the estimator predicts over it and the learner's model
+        integrates over it; ``None``: ``scenario.dt``)."""
         est, learner_state = state
+        dt = self.scenario.dt
+        if period is not None:
+            period = jnp.asarray(period, float)
+            dt = jnp.where(jnp.isfinite(period) & (period > 0), period, dt)
         est = jax.lax.cond(
             time == 0,
             lambda: est,
-            lambda: sensing.update(self.scenario.estimator, est, measurement, self.scenario.dt),
+            lambda: sensing.update(self.scenario.estimator, est, measurement, dt),
         )
         # any closed-loop controller may be wrapped (the baseline, the network): only the
         # learner takes what was applied, and whether this period was measured (all three
@@ -1743,6 +1797,8 @@ class OnlineLearner(eqx.Module):
         told = {} if applied is None else {"applied": applied}
         if getattr(self.learner, "takes_measured", False):
             told["measured"] = jnp.all(jnp.isfinite(jnp.asarray(measurement)))
+        if period is not None and getattr(self.learner, "takes_period", False):
+            told["period"] = period
         learner_state, action, info = self.learner.step(
             learner_state, self._observe(est.mean), time, **told
         )

@@ -76,3 +76,37 @@ def test_rollout_shape_jit_vmap():
     np.testing.assert_allclose(
         np.asarray(out[2]), np.asarray(rollout(scenario, states0[2], actions)), atol=1e-6
     )
+
+
+def test_jittered_periods_are_what_the_truth_integrates_and_the_clock_adds(one_lap):
+    # Scenario.period_jitter: each period lasts dt + e, e ~ N(0, s^2) clipped at dt / 2; the
+    # trace's time is the clock (the sum of the periods) and its period what each step was told
+    scenario, fixed = one_lap
+    m = int(np.sum(np.asarray(fixed.trace.active)))  # recorded steps (the rest stay zero)
+    assert np.all(np.asarray(fixed.trace.period[:m]) == np.float32(0.2))
+    np.testing.assert_array_equal(
+        np.asarray(fixed.trace.time[:m]), np.arange(m, dtype=np.float32) * np.float32(0.2)
+    )
+    jittered = scenario.replace(period_jitter=0.01)
+    result = simulate(jittered, baseline_controller(), jax.random.key(3), jnp.asarray(1.0), STEPS)
+    trace = result.trace
+    n = int(np.sum(np.asarray(trace.active)))
+    period, time = np.asarray(trace.period[:n], float), np.asarray(trace.time[:n], float)
+    assert period[0] == pytest.approx(0.2)  # nothing ended before the first measurement
+    assert np.std(period[1:] - 0.2) == pytest.approx(0.01, rel=0.1)
+    assert abs(np.mean(period[1:] - 0.2)) < 0.002
+    assert np.all((period >= 0.1) & (period <= 0.3))
+    np.testing.assert_allclose(np.diff(time), period[1:], atol=1e-4)
+    # the truth moved over each period's own duration: one step of the stepper from state k
+    # with action k over period k + 1 gives state k + 1 (over dt it would not)
+    step = jax.jit(
+        jax.vmap(lambda s, a, d: scenario.stepper.step(scenario.physics, s, a, 0.0, d)[0])
+    )
+    k = slice(0, 100)
+    truth, action = trace.truth[:101], trace.action[k]
+    told = step(truth[k], action, trace.period[1:101])
+    np.testing.assert_allclose(np.asarray(told), np.asarray(truth[1:]), atol=1e-5)
+    nominal = step(truth[k], action, jnp.full((100,), 0.2))
+    assert np.abs(np.asarray(nominal - truth[1:])[:, :2]).max() > 1e-4
+    # the baseline still laps the track
+    assert bool(result.metrics.completed)

@@ -82,3 +82,35 @@ def test_files_that_are_not_whole_states_are_refused(saved, tmp_path):
         online.save(tmp_path / "bad.npz", state, 0.0, {"when": object()})
     # an interrupted or refused save leaves nothing behind
     assert sorted(p.name for p in tmp_path.iterdir()) == ["truncated.npz"]
+
+
+def test_a_version_1_file_reads_with_every_period_the_nominal_one(saved, tmp_path):
+    # version 1 (before LearnerState.periods): the same archive without that array; read
+    # back, every other array is the saved one and the periods are dt, which they were then
+    import io
+    import json
+
+    scenario, online, state, path = saved
+    with np.load(path, allow_pickle=False) as archive:
+        header = json.loads(archive["header"].tobytes())
+        arrays = {name: archive[name] for name in archive.files if name != "header"}
+    index = [entry[0] for entry in header["layout"]].index("[1].periods")
+    old = [arrays[f"leaf_{i}"] for i in range(len(header["layout"])) if i != index]
+    header["version"] = 1
+    header["layout"] = [e for i, e in enumerate(header["layout"]) if i != index]
+    buffer = io.BytesIO()
+    leaves = {f"leaf_{i}": a for i, a in enumerate(old)}
+    np.savez(buffer, header=np.frombuffer(json.dumps(header).encode(), np.uint8), **leaves)
+    v1 = tmp_path / "v1.npz"
+    v1.write_bytes(buffer.getvalue())
+    restored, time = online.restore(v1)
+    assert time == pytest.approx(12.4)
+    _same(restored, state)  # the saved periods were dt as well (a fresh state)
+    np.testing.assert_array_equal(np.asarray(restored[1].periods), np.float32(scenario.dt))
+    # a version this code does not know is refused, naming it
+    header["version"] = 99
+    buffer = io.BytesIO()
+    np.savez(buffer, header=np.frombuffer(json.dumps(header).encode(), np.uint8), **leaves)
+    (tmp_path / "v99.npz").write_bytes(buffer.getvalue())
+    with pytest.raises(ValueError, match="unsupported terralearn learner state version 99"):
+        online.restore(tmp_path / "v99.npz")

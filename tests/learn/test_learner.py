@@ -804,3 +804,43 @@ def test_the_move_bound_bounds_the_located_estimates_move(icy_run):
     assert free > 2.0  # the steps far out move the estimate by more than either bound
     with pytest.raises(ValueError, match="innovation_move_bound"):
         Learner.for_scenario(scenario, LearnerConfig(innovation_move_bound=-1.0))
+
+
+def _drive_online(online, key, steps, jitter, told, seed=0):
+    """A rover calling ``online``'s compiled step once per control period, its loop's
+    periods ``dt + e`` (``e ~ N(0, jitter^2)``, clipped at ``dt / 2``; the truth stepped
+    over each), telling the step each period's duration if ``told``. The last estimates."""
+    from terralearn import sensing
+
+    scenario = online.scenario
+    dt = float(scenario.dt)
+    advance = jax.jit(lambda s, a, d: scenario.stepper.step(scenario.physics, s, a, 0.0, d)[0])
+    measure = jax.jit(lambda k, s: sensing.measure(k, scenario.noise, s))
+    keys = jax.random.split(key, steps + 1)
+    rng = np.random.default_rng(seed)
+    truth = jnp.asarray(scenario.start, jnp.float32)
+    state = online.init(keys[-1], measure(keys[0], truth))
+    step = online.compiled_step()
+    clock, period = 0.0, dt
+    for k in range(steps):
+        z = measure(keys[k], truth)
+        told_period = np.float32(period) if told else None
+        state, action, info = step(state, z, np.float32(clock), None, told_period)
+        period = dt + float(np.clip(jitter * rng.normal(), -dt / 2, dt / 2))
+        truth = advance(truth, action, np.float32(period))
+        clock += period
+    return info.estimates
+
+
+@ONLINE
+def test_a_rover_that_tells_its_jittered_periods_learns_as_on_fixed_ones(icy_run):
+    # a control loop that keeps its 0.2 s only to 10 ms (1 sigma): the rover's clock tells
+    # the online step each period's duration, and the learner's model integrates over it.
+    # mu_w ends within 1% of the truth, inside its interval (told the nominal period instead,
+    # the same drives ended 1-2% off, docs/learner.md section 10)
+    scenario, learner, _ = icy_run
+    online = OnlineLearner(learner=learner, scenario=scenario)
+    est = _drive_online(online, jax.random.key(7), STEPS, 0.01, told=True)
+    value, low, high = (float(x[1]) for x in (est.value, est.low, est.high))
+    assert bool(est.identifiable[1]) and low <= 0.6 <= high
+    assert value == pytest.approx(0.6, rel=0.01)
