@@ -159,6 +159,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="rates of lost pose readings, a,b,... in [0, 1) (default: the --config's, 0)",
     )
     sw.add_argument(
+        "--period-jitter",
+        type=_finite_list,
+        help="control loop period spreads [ms], a,b,... in [0, 50] (default: the --config's, 0)",
+    )
+    sw.add_argument(
         "--c-s", type=_finite_list, help="viscous c_s values [N s/m], a,b,... (default: tied)"
     )
     sw.add_argument(
@@ -677,6 +682,9 @@ def _validate_sweep(args) -> None:
     bad = [v for v in args.dropout or () if not 0.0 <= v < 1.0]
     if bad:
         raise UsageError(f"argument --dropout: must be in [0, 1), got {bad[0]}")
+    bad = [v for v in args.period_jitter or () if not 0.0 <= v <= 50.0]
+    if bad:
+        raise UsageError(f"argument --period-jitter: must be in [0, 50] ms, got {bad[0]}")
     _validate_model(args)
     if args.out is not None:
         if not args.out.endswith(".parquet"):
@@ -714,6 +722,7 @@ def _sweep(args) -> int:
             for name, c in (("c_s", terrain.c_s), ("c_w", terrain.c_w))
         ),
         dropout=args.dropout,
+        period_jitter_ms=args.period_jitter,
     )
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     rows, walls = campaign(
@@ -783,9 +792,10 @@ def _print_sweep(info, terrains, rows, out) -> None:
 
     ga = info["controller"] == "ga"
     varied = list(info["settings"][0])
-    # the terrain's columns: slope, mu_s, mu_w, the viscous ones and the sensor's dropout
-    # where the grid sets them
-    shown = ["mu_s", "mu_w", *(c for c in ("c_s", "c_w", "dropout") if c in terrains[0])]
+    # the terrain's columns: slope, mu_s, mu_w, the viscous ones, the sensor's dropout and
+    # the loop's period jitter where the grid sets them
+    optional = ("c_s", "c_w", "dropout", "period_jitter_ms")
+    shown = ["mu_s", "mu_w", *(c for c in optional if c in terrains[0])]
     names = info["coefficients"]
     listed = ", ".join(names)
     header = ["slope", *shown, *varied, "laps (min)", "J_tot baseline, median"]

@@ -28,6 +28,7 @@ def _run(*args):
         (["--dropout", "1"], "--dropout"),
         (["--dropout", "-0.1"], "--dropout"),
         (["--period-jitter", "-1"], "--period-jitter"),
+        (["--period-jitter", "nan"], "--period-jitter"),
         (["--period-jitter", "60"], "--period-jitter"),
         (["--controller", "nn", "--network", "/nonexistent/net.eqx"], "--network"),
         (["--controller", "baseline", "--network", "x.eqx"], "--network"),
@@ -374,6 +375,7 @@ def test_nn_trains_saves_and_reloads_the_same_network(tmp_path):
         (["--vary", "conflict_ratio=0.2,1.5"], "--vary"),
         (["--c-w", "1,-3"], "--c-w"),
         (["--c-s", "mud"], "--c-s"),
+        (["--period-jitter", "0,60"], "--period-jitter"),
         (["--model", "polynomial"], "--model"),
         (["--controller", "baseline", "--model", "viscous-coulomb"], "--model"),
         (["--controller", "baseline", "--warm-start", "pyproject.toml"], "--warm-start"),
@@ -397,16 +399,18 @@ def test_sweep_writes_one_row_per_run_and_each_is_that_single_run(tmp_path):
 
     out = tmp_path / "sweep.parquet"
     args = ["--controller", "baseline", "--seeds", "2", "--first-seed", "3", "--laps", "1"]
-    args += ["--slope", "30,20", "--mu-w", "1,0.6", "--dropout", "0,0.3"]
+    args += ["--slope", "30,20", "--mu-w", "1,0.6", "--dropout", "0,0.3", "--period-jitter", "0,10"]
     args += ["--cores", "2", "--out", str(out)]
     proc = _run("sweep", *args)
     assert proc.returncode == 0, proc.stderr
     assert "2 device(s)" in proc.stdout and f"wrote {out}" in proc.stdout
     rows = pq.read_table(out).to_pylist()
-    assert len(rows) == 16  # 2 slopes x 1 mu_s x 2 mu_w x 2 dropout rates, x 2 seeds
+    assert len(rows) == 32  # 2 slopes x 1 mu_s x 2 mu_w x 2 dropout rates x 2 jitters, x 2 seeds
     assert {(r["slope_deg"], r["mu_w"], r["dropout"], r["seed"]) for r in rows} == {
         (s, m, p, k) for s in (30.0, 20.0) for m in (1.0, 0.6) for p in (0.0, 0.3) for k in (3, 4)
     }
+    assert {r["period_jitter_ms"] for r in rows} == {0.0, 10.0}
+    rows, jittery = [[r for r in rows if r["period_jitter_ms"] == j] for j in (0.0, 10.0)]
 
     def run_alone(*flags):
         flags = ("--seed", "4", "--laps", "1", "--slope", "20", "--mu-w", "0.6", *flags)
@@ -423,6 +427,12 @@ def test_sweep_writes_one_row_per_run_and_each_is_that_single_run(tmp_path):
         assert row["sim_time_s"] == pytest.approx(want["sim_time_s"], abs=1e-3)
         assert want["dropout"] == rate and (want["lost_readings"] > 100) == (rate > 0)
     assert lossy["J_tot"] != pytest.approx(plain["J_tot"], rel=1e-4)
+    # and a jittered row is the single run on that loop
+    shaky = run_alone("--period-jitter", "10")
+    key = (20.0, 0.6, 0.0, 4)
+    row = next(r for r in jittery if (r["slope_deg"], r["mu_w"], r["dropout"], r["seed"]) == key)
+    assert row["J_tot"] == pytest.approx(shaky["J_tot"], rel=1e-4)
+    assert shaky["J_tot"] != pytest.approx(plain["J_tot"], rel=1e-4)
     # an existing file is not replaced without --force, and is left as it was
     before = out.read_bytes()
     again = _run("sweep", *args)

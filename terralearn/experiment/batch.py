@@ -201,12 +201,15 @@ def sweep(
     return results, time.perf_counter() - start
 
 
-def terrain_grid(slopes_deg, mu_s, mu_w, c_s=None, c_w=None, dropout=None) -> list[dict]:
+def terrain_grid(
+    slopes_deg, mu_s, mu_w, c_s=None, c_w=None, dropout=None, period_jitter_ms=None
+) -> list[dict]:
     """Every combination of the slopes [deg] and friction coefficients, as dicts. The
     viscous ``c_s``, ``c_w`` [N s/m] (``docs/model.md`` section 2) join the grid where
     given; left out (``None``) they are tied to ``mu_s``, ``mu_w`` on every terrain (the
     terrains of one sweep share one structure: all set or all tied). ``dropout``: the
-    sensor's rates of lost readings (``SensorNoise.dropout``), a grid axis too where
+    sensor's rates of lost readings (``SensorNoise.dropout``), and ``period_jitter_ms``, the
+    control loop's period spreads [ms] (``Scenario.period_jitter``), grid axes too where
     given (left out: the scenario's)."""
     grid = [
         {"slope_deg": float(s), "mu_s": float(a), "mu_w": float(b)}
@@ -214,7 +217,8 @@ def terrain_grid(slopes_deg, mu_s, mu_w, c_s=None, c_w=None, dropout=None) -> li
         for a in mu_s
         for b in mu_w
     ]
-    for name, values in (("c_s", c_s), ("c_w", c_w), ("dropout", dropout)):
+    axes = {"c_s": c_s, "c_w": c_w, "dropout": dropout, "period_jitter_ms": period_jitter_ms}
+    for name, values in axes.items():
         if values is not None:
             grid = [{**t, name: float(v)} for t in grid for v in values]
     return grid
@@ -283,6 +287,7 @@ def campaign(
                 if "dropout" in t
                 else {}
             ),
+            **({"period_jitter": t["period_jitter_ms"] / 1e3} if "period_jitter_ms" in t else {}),
         )
         for t in terrains
     ]
