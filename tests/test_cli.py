@@ -678,14 +678,15 @@ def test_identify_places_a_log_with_dropped_rows_on_the_control_period_grid(
 
 
 def test_identify_takes_each_period_from_the_logs_clock(tmp_path, capsys):
-    # a baseline drive on the icy terrain whose control loop kept its 0.2 s only to 10 ms
+    # a baseline lap on the icy terrain whose control loop kept its 0.2 s only to 10 ms
     # (1 sigma): by its time column the replay integrates each period over its own duration
     # and learns mu_w as from a loop on the grid; without the column (every period 0.2 s)
-    # the same log's mu_w is further off
+    # the same log's mu_w is further off (the 601-row log shares its untimed replay with
+    # the icy drive's identification above)
     import pyarrow.parquet as pq
 
     log = tmp_path / "jittery.parquet"
-    terrain = ("--slope", "20", "--mu-s", "3", "--mu-w", "0.6", "--laps", "2")
+    terrain = ("--slope", "20", "--mu-s", "3", "--mu-w", "0.6", "--laps", "1")
     proc = _run("run", *terrain, "--period-jitter", "10", "--trace", str(log), "--json")
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["period_jitter_ms"] == 10.0
@@ -698,4 +699,7 @@ def test_identify_takes_each_period_from_the_logs_clock(tmp_path, capsys):
     pq.write_table(pq.read_table(log).drop(["time"]), untimed)
     nominal = _identify_here(capsys, untimed)
     assert nominal["period_jitter_ms"] == 0.0
-    assert abs(nominal["mu_w_hat"] - 0.6) > abs(told["mu_w_hat"] - 0.6)
+    # (measured: 0.6002 [0.5972, 0.6032] by the clock, 0.5844 [0.5761, 0.5927] without it)
+    assert abs(nominal["mu_w_hat"] - 0.6) > 2 * abs(told["mu_w_hat"] - 0.6)
+    low, high = nominal["mu_w_ci"]
+    assert not low <= 0.6 <= high  # the unmodelled periods bias it past its own interval
