@@ -870,6 +870,8 @@ def _reproduce(args, argv) -> int:
     with tqdm(total=total, desc="terralearn reproduce", unit="run", file=sys.stderr) as bar:
 
         def tick(description):
+            if _TERMINATED:  # a kill whose KeyboardInterrupt Python swallowed (see main)
+                raise KeyboardInterrupt
             bar.set_postfix_str(description)
             bar.update()
 
@@ -1069,6 +1071,20 @@ def _identify(args) -> int:
     return 0
 
 
+#: the signals received (SIGTERM), for the progress callbacks to act on when the
+#: KeyboardInterrupt raised for one was swallowed
+_TERMINATED: list[int] = []
+
+
+def _on_terminate(signum, frame):
+    """SIGTERM as Ctrl-C. The ``KeyboardInterrupt`` is raised wherever Python runs when the
+    signal arrives; inside a garbage-collection callback (JAX registers one) Python prints
+    it as ignored and goes on, so the signal is also recorded for ``reproduce``'s progress
+    callback to raise again after the current run."""
+    _TERMINATED.append(signum)
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     import signal
 
@@ -1076,7 +1092,7 @@ def main(argv: list[str] | None = None) -> int:
     raw = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(raw)
     # a kill (SIGTERM) is handled as Ctrl-C: the partial results are kept and named
-    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, _on_terminate)
     try:
         if args.command == "reproduce":
             return _reproduce(args, raw)

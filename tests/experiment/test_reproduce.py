@@ -260,3 +260,28 @@ def test_interrupt_leaves_no_report_and_names_the_partial_results(tmp_path):
     partial = list(tmp_path.glob("run.partial-*"))
     assert len(partial) == 1 and str(partial[0]) in stderr
     assert not out.exists() and not (partial[0] / "report.md").exists()
+
+
+def test_a_kill_whose_interrupt_python_swallowed_stops_at_the_next_run(
+    tmp_path, capsys, monkeypatch
+):
+    # SIGTERM raises KeyboardInterrupt wherever Python is; inside a garbage-collection
+    # callback Python prints it as ignored and goes on (seen once in a fresh clone's suite:
+    # the run completed). The signal is also recorded, and the progress callback stops the
+    # run after the run in hand, keeping the partial results
+    from terralearn import cli
+
+    config = tmp_path / "tiny.toml"
+    config.write_text(TINY)
+    out = tmp_path / "run"
+    monkeypatch.setattr(cli, "_TERMINATED", [signal.SIGTERM])  # as if one was swallowed
+    handler = signal.getsignal(signal.SIGTERM)
+    try:
+        code = cli.main(["reproduce", "--config", str(config), "--out", str(out)])
+    finally:
+        signal.signal(signal.SIGTERM, handler)
+    assert code == 130
+    err = capsys.readouterr().err
+    partial = list(tmp_path.glob("run.partial-*"))
+    assert len(partial) == 1 and str(partial[0]) in err
+    assert not out.exists() and not (partial[0] / "results" / "runs.json").exists()
