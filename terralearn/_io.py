@@ -86,11 +86,8 @@ def _grid_index(times, dt, tolerance):
     """Each row's control period, counted from row 0: row ``i`` lies
     ``round((t_i - t_{i-1}) / dt)`` periods after row ``i - 1``, within ``tolerance``
     periods of a whole number (so a clock that drifts from period to period, as a real
-    loop's does, stays on its own grid). ``ValueError`` as :func:`log_on_grid`."""
-    times = np.asarray(times, float)
-    bad = np.flatnonzero(~np.isfinite(times))
-    if bad.size:
-        raise ValueError(f"row {bad[0]}: time is not finite")
+    loop's does, stays on its own grid); ``times`` finite. ``ValueError`` as
+    :func:`log_on_grid`."""
     gaps = np.diff(times) / dt
     steps = np.rint(gaps).astype(np.int64)
     off = np.flatnonzero(np.abs(gaps - steps) > tolerance)
@@ -117,15 +114,32 @@ def _grid_index(times, dt, tolerance):
     return np.concatenate([[0], np.cumsum(steps)])
 
 
-def log_on_grid(measurements, applied, times, dt, tolerance=0.25):
+def log_on_grid(measurements, applied, times, dt, tolerance=0.25, exact=1e-6):
     """The log's rows placed on the control period grid: each row
     ``round((t_i - t_{i-1}) / dt)`` periods after the row before it, within ``tolerance``
     periods of a whole number. A period that no row falls on (a dropped row) gets a missing
     measurement (NaN) and the action of the row before it, which the actuators held until
-    the next command. Returns ``(measurements (N, 3), applied (N, 2), filled (N,) bool)``
-    with ``N`` the periods from the first row to the last. ``ValueError`` naming the first
-    row that is not finite, off the grid, not a period after the row before it, or after a
-    gap of more than :data:`MAX_GAP_PERIODS`."""
+    the next command.
+
+    Returns ``(measurements (N, 3), applied (N, 2), filled (N,) bool, durations)`` with
+    ``N`` the periods from the first row to the last; ``durations`` (N,) is each period's
+    length [s] by the log's clock (``t_k - t_{k-1}`` where grid period ``k`` and the one
+    before it are both rows of the log, ``dt`` where either is missing: that transition is
+    no evidence anyway), or ``None`` where every one is within ``exact`` (relative) of
+    ``dt``: a log on the exact grid. ``ValueError`` naming the first row that is not
+    finite, off the grid, not a period after the row before it, or after a gap of more
+    than :data:`MAX_GAP_PERIODS`, or the time column's step where its median is not
+    ``dt`` (within ``tolerance``: most likely a log of another control period)."""
+    times = np.asarray(times, float)
+    bad = np.flatnonzero(~np.isfinite(times))
+    if bad.size:
+        raise ValueError(f"row {bad[0]}: time is not finite")
+    step = float(np.median(np.diff(times)))
+    if not abs(step - dt) <= tolerance * dt:
+        raise ValueError(
+            f"its time column steps by {step:g} s, the control period is {dt:g} s"
+            " (the scenario's dt)"
+        )
     index = _grid_index(times, dt, tolerance)
     n = int(index[-1]) + 1
     grid_z = np.full((n, 3), np.nan)
@@ -134,20 +148,9 @@ def log_on_grid(measurements, applied, times, dt, tolerance=0.25):
     last_row = np.searchsorted(index, np.arange(n), side="right") - 1
     filled = np.ones(n, bool)
     filled[index] = False
-    return grid_z, np.asarray(applied, float)[last_row], filled
-
-
-def period_durations(times, dt, tolerance=1e-6):
-    """Each control period's duration [s] by the log's clock, on the grid of
-    :func:`log_on_grid` (whose checks ``times`` must pass): for grid period ``k`` whose row
-    and the row before it are both in the log, ``t_k - t_{k-1}``; ``dt`` where either is
-    missing (that transition is no evidence anyway). ``None`` where every duration is
-    within ``tolerance`` (relative) of ``dt``: a log on the exact grid."""
-    times = np.asarray(times, float)
-    index = _grid_index(times, dt, 0.5)
-    durations = np.full(int(index[-1]) + 1, float(dt))
+    durations = np.full(n, float(dt))
     consecutive = np.flatnonzero(np.diff(index) == 1) + 1
     durations[index[consecutive]] = times[consecutive] - times[consecutive - 1]
-    if np.all(np.abs(durations - dt) <= tolerance * dt):
-        return None
-    return durations
+    if np.all(np.abs(durations - dt) <= exact * dt):
+        durations = None
+    return grid_z, np.asarray(applied, float)[last_row], filled, durations

@@ -944,7 +944,7 @@ def _identify(args) -> int:
     _validate_outputs(args)
     import numpy as np
 
-    from ._io import log_on_grid, period_durations, read_log
+    from ._io import log_on_grid, read_log
 
     try:  # read and checked before JAX loads
         measurements, applied, times = read_log(args.log)
@@ -964,21 +964,11 @@ def _identify(args) -> int:
     filled = np.zeros(rows, bool)
     durations = None
     if times is not None:
-        bad = np.flatnonzero(~np.isfinite(times))
-        if bad.size:
-            raise UsageError(f"argument log: row {bad[0]}: time is not finite")
-        step = float(np.median(np.diff(times)))
-        if not abs(step - dt) <= 0.01 * dt:
-            raise UsageError(
-                f"argument log: its time column steps by {step:g} s, the learner's control"
-                f" period is {dt:g} s ([scenario] dt in --config)"
-            )
-        try:  # dropped rows become periods without a measurement
-            measurements, applied, filled = log_on_grid(measurements, applied, times, dt)
+        try:  # dropped rows become periods without a measurement; the rover's clock gives
+            # each period's own duration, where its loop did not keep dt
+            measurements, applied, filled, durations = log_on_grid(measurements, applied, times, dt)
         except ValueError as error:
             raise UsageError(f"argument log: {error}") from None
-        # the rover's clock: each period's own duration, where its loop did not keep dt
-        durations = period_durations(times, dt)
     periods = measurements.shape[0]
     measured = np.all(np.isfinite(measurements), axis=1)
     _enable_compilation_cache()

@@ -32,8 +32,12 @@ def test_a_log_is_placed_on_the_control_period_grid_with_its_lost_rows_filled():
     times = np.array([10.0, 10.21, 10.79, 11.0])
     z = np.arange(12.0).reshape(4, 3)
     applied = np.array([[0.1, 1.0], [0.2, 2.0], [0.3, 3.0], [0.4, 4.0]])
-    grid_z, grid_a, filled = log_on_grid(z, applied, times, 0.2)
+    grid_z, grid_a, filled, durations = log_on_grid(z, applied, times, 0.2)
     assert filled.tolist() == [False, False, True, True, False, False]
+    # by the log's clock: periods 1 and 5 follow a row, the others a dropped row (or none)
+    np.testing.assert_allclose(durations, [0.2, 0.21, 0.2, 0.2, 0.2, 0.21])
+    on_grid = log_on_grid(z, applied, 10.0 + 0.2 * np.array([0, 1, 4, 5]), 0.2)
+    assert on_grid[3] is None  # every period dt: the untimed replay
     np.testing.assert_array_equal(grid_z[~filled], z)
     assert np.all(np.isnan(grid_z[filled]))
     np.testing.assert_array_equal(grid_a, applied[[0, 1, 1, 1, 2, 3]])
@@ -42,6 +46,7 @@ def test_a_log_is_placed_on_the_control_period_grid_with_its_lost_rows_filled():
         ([0.0, 0.2, 0.2, 0.4], "row 2: time 0.2 s is not a control period after row 1"),
         ([0.0, 0.2, 0.4, 0.4 + 0.2 * (MAX_GAP_PERIODS + 1)], "row 3: time 200.6 s is 1001"),
         ([0.0, np.nan, 0.4, 0.6], "row 1: time is not finite"),
+        ([0.0, 0.1, 0.2, 0.3], "time column steps by 0.1 s, the control period is 0.2 s"),
     ):
         with pytest.raises(ValueError, match=message):
             log_on_grid(z, applied, np.array(bad), 0.2)

@@ -30,7 +30,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .. import sensing
 from .._types import Key
-from ..control import Observation, observe
+from ..control import Observation, observe, takes
 from ..scenario import Scenario
 from ..tracks import nearest, progress_increment
 
@@ -101,18 +101,6 @@ class Trace(eqx.Module):
     travelled: Float[Array, " T"]
     active: Bool[Array, " T"]
     controller: object = None
-
-
-def _takes_measured(controller) -> bool:
-    """Whether ``controller.step`` takes ``measured`` (a learner: whether this period's
-    reading arrived); the others get the three arguments of the protocol above."""
-    return bool(getattr(controller, "takes_measured", False))
-
-
-def _takes_period(controller) -> bool:
-    """Whether ``controller.step`` takes ``period`` (a learner: the duration of the period
-    that ended, told where the periods vary)."""
-    return bool(getattr(controller, "takes_period", False))
 
 
 class _Carry(eqx.Module):
@@ -189,8 +177,8 @@ def closed_loop(
         )
         obs = make_observation(est.mean)
         # a learner takes no evidence from a period whose reading was lost
-        told = {"measured": jnp.all(jnp.isfinite(z))} if _takes_measured(controller) else {}
-        if jittered and _takes_period(controller):
+        told = {"measured": jnp.all(jnp.isfinite(z))} if takes(controller, "measured") else {}
+        if jittered and takes(controller, "period"):
             told["period"] = elapsed
         controller_state, action, info = controller.step(carry.controller, obs, time, **told)
         action = scenario.vehicle.clip_action(action)

@@ -177,7 +177,8 @@ def load(path: str | Path, online):
     measurement = jnp.zeros(3)  # only the state's layout is wanted: nothing runs
     like = jax.eval_shape(online.init, jax.random.key(0), measurement)
     added = _ADDED.get(header["version"], ())
-    expected = [entry for entry in layout(like) if entry[0] not in added]
+    entries = layout(like)
+    expected = [entry for entry in entries if entry[0] not in added]
     if len(header["layout"]) != len(expected):
         raise ValueError(
             f"{path}: saved for another learner layout: {len(header['layout'])} arrays in the"
@@ -190,7 +191,7 @@ def load(path: str | Path, online):
                 f" here, {saved[2]}{saved[1]} in the file"
             )
     structs, treedef = jax.tree.flatten(like)
-    paths = [entry[0] for entry in layout(like)]
+    paths = [entry[0] for entry in entries]
     impls = iter(header["key_impls"])
     leaves = []
     saved = iter(range(len(header["layout"])))

@@ -35,7 +35,7 @@ from jaxtyping import Array, Bool, Float, Int
 from .. import sensing
 from .._batching import row_vmap
 from .._types import Key
-from ..control import BaselineParams, Observation, baseline_policy, observe
+from ..control import BaselineParams, Observation, baseline_policy, observe, takes
 from ..dynamics import MoreauStepper
 from ..scenario import Scenario
 from ..tracks import Track
@@ -560,6 +560,8 @@ class Learner(eqx.Module):
     takes_measured = True
     #: ``step`` takes ``period`` (the closed loop passes it where the periods vary)
     takes_period = True
+    #: ``step`` takes ``applied`` (:class:`OnlineLearner` passes it where the rover tells it)
+    takes_applied = True
 
     @classmethod
     def for_scenario(
@@ -1721,13 +1723,26 @@ class OnlineLearner(eqx.Module):
     def compiled_step(self):
         """``step`` compiled with the learner and scenario as constants: a call passes only
         the state, the measurement and the time (less dispatch work per control period
-        than ``equinox.filter_jit(self.step)``, which flattens the whole learner)."""
+        than ``equinox.filter_jit(self.step)``, which flattens the whole learner).
+
+        The time, ``applied`` and ``period`` go in as float32 whatever their Python or
+        NumPy type, and a call that does not tell ``applied`` runs the program of one that
+        does (with a NaN action, which the learner reads as not told: the same numbers), so
+        a rover whose first override comes mid-drive does not stop to compile the step
+        again. ``period`` shapes the program: tell it at every call or at none."""
         dynamic, static = eqx.partition(self, eqx.is_array)
+        untold = np.full(2, np.nan, np.float32) if takes(self.learner, "applied") else None
 
         @jax.jit
-        def step(state, measurement, time, applied=None, period=None):
+        def compiled(state, measurement, time, applied, period):
             return eqx.combine(dynamic, static).step(state, measurement, time, applied, period)
 
+        def step(state, measurement, time, applied=None, period=None):
+            applied = untold if applied is None else np.asarray(applied, np.float32)
+            period = None if period is None else np.float32(period)
+            return compiled(state, measurement, np.float32(time), applied, period)
+
+        step.compiled = compiled  # the jitted function (its cache: one program per signature)
         return step
 
     def save(self, path, state, time, metadata: dict | None = None) -> None:
@@ -1794,10 +1809,12 @@ class OnlineLearner(eqx.Module):
         # any closed-loop controller may be wrapped (the baseline, the network): only the
         # learner takes what was applied, and whether this period was measured (all three
         # pose components finite; the estimator predicts through a missing one)
-        told = {} if applied is None else {"applied": applied}
-        if getattr(self.learner, "takes_measured", False):
+        told = {}
+        if applied is not None and takes(self.learner, "applied"):
+            told["applied"] = applied
+        if takes(self.learner, "measured"):
             told["measured"] = jnp.all(jnp.isfinite(jnp.asarray(measurement)))
-        if period is not None and getattr(self.learner, "takes_period", False):
+        if period is not None and takes(self.learner, "period"):
             told["period"] = period
         learner_state, action, info = self.learner.step(
             learner_state, self._observe(est.mean), time, **told

@@ -1,5 +1,7 @@
 """``terralearn reproduce`` and ``terralearn report``: a tiny run (2 seeds, 1 lap)."""
 
+import contextlib
+import io
 import json
 import os
 import signal
@@ -40,15 +42,32 @@ def _cli(*args, **kwargs):
     )
 
 
+def _main(*args):
+    """``terralearn ARGS`` run by its entry point in this process: ``(exit status, stdout,
+    stderr)``. A second reproduction here reuses the first one's compiled programs (a
+    subprocess traces, lowers and loads them all again from the persistent cache: about 45
+    s of the tiny run's 70 on a 2-core host); the tests of a kill run the command itself."""
+    from terralearn import cli
+
+    out, err = io.StringIO(), io.StringIO()
+    handler = signal.getsignal(signal.SIGTERM)  # main() handles a kill as Ctrl-C
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            code = cli.main([str(a) for a in args])
+    finally:
+        signal.signal(signal.SIGTERM, handler)
+    return code, out.getvalue(), err.getvalue()
+
+
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     folder = tmp_path_factory.mktemp("reproduce")
     config = folder / "tiny.toml"
     config.write_text(TINY)
     out = folder / "run"
-    proc = _cli("reproduce", "--config", str(config), "--out", str(out))
-    assert proc.returncode == 0, proc.stderr
-    assert "Table 3" in proc.stdout
+    code, stdout, stderr = _main("reproduce", "--config", config, "--out", out)
+    assert code == 0, stderr
+    assert "Table 3" in stdout
     return out
 
 
@@ -94,8 +113,8 @@ def test_run_directory_contents(run_dir):
 def test_report_remakes_identical_tables(run_dir):
     before = (run_dir / "tables.json").read_bytes(), (run_dir / "report.md").read_bytes()
     (run_dir / "tables.json").unlink()
-    proc = _cli("report", str(run_dir))
-    assert proc.returncode == 0, proc.stderr
+    code, _, stderr = _main("report", run_dir)
+    assert code == 0, stderr
     assert ((run_dir / "tables.json").read_bytes(), (run_dir / "report.md").read_bytes()) == before
 
 
@@ -103,12 +122,12 @@ def test_refuses_to_overwrite_and_force_gives_the_same_numbers(run_dir, tmp_path
     config = tmp_path / "tiny.toml"
     config.write_text(TINY)
     before = _results(run_dir)
-    proc = _cli("reproduce", "--config", str(config), "--out", str(run_dir))
-    assert proc.returncode == 2 and "--out" in proc.stderr and "--force" in proc.stderr
-    assert len(proc.stderr.strip().splitlines()) == 1
+    code, _, stderr = _main("reproduce", "--config", config, "--out", run_dir)
+    assert code == 2 and "--out" in stderr and "--force" in stderr
+    assert len(stderr.strip().splitlines()) == 1
     assert _results(run_dir) == before
-    proc = _cli("reproduce", "--config", str(config), "--out", str(run_dir), "--force")
-    assert proc.returncode == 0, proc.stderr
+    code, _, stderr = _main("reproduce", "--config", config, "--out", run_dir, "--force")
+    assert code == 0, stderr
     assert _results(run_dir) == before  # same seeds and configuration: same numbers
 
 

@@ -323,7 +323,8 @@ def test_the_learner_learns_from_the_actions_the_rover_applied(icy_run):
     # layer, a teleoperator): the icy terrain's baseline drive replayed through a learner
     # whose baseline has other gains, so that what it would have done differs from what
     # the rover did by up to about 1 rad/s. Told the applied actions (Eqs. 3-4 propagate
-    # with them) it learns mu_w; told nothing, it propagates its own and does not.
+    # with them) it learns mu_w; told nothing, it propagates its own and does not. Told
+    # or not, the rover's compiled step is one program (no compilation at a first override)
     from terralearn.control import BaselineParams
     from terralearn.experiment.run import baseline_controller
 
@@ -334,7 +335,7 @@ def test_the_learner_learns_from_the_actions_the_rover_applied(icy_run):
     other = BaselineParams(speed_gain=jnp.float32(3.0), wheelbase=jnp.float32(0.6))
     learner = dataclasses.replace(learner, config=config, baseline=other)
     online = OnlineLearner(learner=learner, scenario=scenario)
-    step = eqx.filter_jit(online.step)
+    step = online.compiled_step()
 
     def replay(told, steps=201, feed_back=False):
         state = online.init(jax.random.key(7), jnp.asarray(z[0]))
@@ -342,8 +343,8 @@ def test_the_learner_learns_from_the_actions_the_rover_applied(icy_run):
         for k in range(steps):
             held = None
             if k and told:
-                held = jnp.asarray(action if feed_back else applied[k - 1])
-            state, action, info = step(state, jnp.asarray(z[k]), np.float32(k * 0.2), held)
+                held = action if feed_back else applied[k - 1]
+            state, action, info = step(state, z[k], k * 0.2, held)
             own.append(np.asarray(action))
         return np.array(own), info.estimates
 
@@ -359,6 +360,7 @@ def test_the_learner_learns_from_the_actions_the_rover_applied(icy_run):
     short_untold, plain = replay(False, 40)
     np.testing.assert_allclose(short_fed, short_untold, rtol=0, atol=1e-6)
     np.testing.assert_allclose(np.asarray(fed.value), np.asarray(plain.value), rtol=1e-5)
+    assert step.compiled._cache_size() == 1
 
 
 def test_model_equations_print_physics(icy_run):
