@@ -172,7 +172,10 @@ def _report_text(manifest: dict, runs: list[dict], tables: dict, figures: list[s
         "J_tot_full is over [0, T_f] for all. The baseline's and the network's J are over "
         "[0, T_f] (the network was trained beforehand, in the "
         "simulator). Compute per step is measured in online mode (one call per control "
-        "period, estimator included, after compilation); the paper's is MATLAB on a Dell "
+        "period, estimator included, after compilation), in this command's process, which "
+        f"saw {manifest['machine']['cores_usable']} cores: a control process pinned to one "
+        "core ran the learner's step faster on this project's hosts (`python -m "
+        "benchmarks.affinity`, docs/learner.md section 12); the paper's is MATLAB on a Dell "
         "Xeon desktop. The network's convergence time is the simulated time of its "
         "exploration; its training wall time is in `results/runs.json` (`train_wall_s`).",
         "",
