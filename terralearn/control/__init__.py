@@ -7,8 +7,10 @@ from .observation import Observation, observe
 def takes(controller, argument: str) -> bool:
     """Whether ``controller.step`` takes the keyword ``argument`` beyond the closed loop's
     three (``terralearn.experiment.loop``): its class says so with ``takes_<argument> =
-    True``. The learner takes ``measured`` (whether this period's reading arrived) and
-    ``period`` (the duration of the period that ended, where the periods vary)."""
+    True``. The learner takes ``measured`` (whether this period's reading arrived),
+    ``period`` (the duration of the period that ended, where the periods vary) and
+    ``applied`` (what the rover held over it, where :class:`~terralearn.learn.OnlineLearner`
+    is told)."""
     return bool(getattr(controller, f"takes_{argument}", False))
 
 
