@@ -337,8 +337,12 @@ def test_run_ga_warm_start_reaches_the_learner_that_runs(icy_day_one, monkeypatc
 
 
 def test_nn_trains_saves_and_reloads_the_same_network(tmp_path):
-    path = tmp_path / "net.eqx"
+    # a small network (the tiny reproduction's, tests/experiment/test_reproduce.py: its
+    # training programs are in the compilation cache once either test has run)
+    path, config = tmp_path / "net.eqx", tmp_path / "net.toml"
+    config.write_text("[network]\nepisodes = 64\ntrain_steps = 600\nwidth = 32\n")
     common = ("run", "--controller", "nn", "--laps", "1", "--seed", "1", "--json")
+    common += ("--config", str(config))
     trained = _run(*common, "--save-network", str(path))
     assert trained.returncode == 0, trained.stderr
     loaded = _run(*common, "--network", str(path))
