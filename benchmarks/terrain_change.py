@@ -45,7 +45,7 @@ def changed_scenario(change_at: float, after: dict) -> Scenario:
 
 
 def _one_step_errors(learner, scenario, trace, theta):
-    """Median one-step pose error [m] from the true state with ``theta``, per step."""
+    """Each step's one-step pose error [m], predicted from the true state with ``theta``."""
     truth, actions = np.asarray(trace.truth), np.asarray(trace.action)
     predict = jax.jit(jax.vmap(learner.model.predict, (None, 0, 0, None)))
     out = np.asarray(
