@@ -56,6 +56,15 @@ def _one_step_errors(learner, scenario, trace, theta):
     return np.linalg.norm(out[:, :2] - truth[1:, :2], axis=1)
 
 
+def _share(flags) -> float:
+    """The share of true entries; NaN where there are none (no such steps)."""
+    return float(np.mean(flags)) if np.size(flags) else math.nan
+
+
+def _median(x) -> float:
+    return float(np.median(x)) if np.size(x) else math.nan
+
+
 def run(change_at=150.0, seeds=4, steps=3000, after=None) -> dict:
     after = {"mu_s": 3.0, "mu_w": 0.6} if after is None else after
     scenario = changed_scenario(change_at, after)
@@ -103,9 +112,9 @@ def run(change_at=150.0, seeds=4, steps=3000, after=None) -> dict:
                 "settle_s": settle,
                 "coverage_after": float(np.mean(inside[post])),
                 "false_confidence_after": float(np.mean((identifiable[i] & ~inside)[post])),
-                "located_baseline": float(np.mean(located[i, ~post & ~acted[i]])),
-                "located_learned_before": float(np.mean(located[i, ~post & acted[i]])),
-                "located_after": float(np.mean(located[i, post])),
+                "located_baseline": _share(located[i, ~post & ~acted[i]]),
+                "located_learned_before": _share(located[i, ~post & acted[i]]),
+                "located_after": _share(located[i, post]),
                 "learned_acts_after": float(np.mean(acted[i, post])),
                 "resets_after": int(resets[i, post].sum()),
                 "velocity_resets_after": int(velocity_resets[i, post].sum()),
@@ -120,9 +129,9 @@ def run(change_at=150.0, seeds=4, steps=3000, after=None) -> dict:
         drove = acted[0, 1:]
         before, later = ~post[1:], post[1:]
         errors[name] = {
-            "learned_before": float(np.median(e[drove & before])),
-            "learned_after": float(np.median(e[drove & later])),
-            "baseline_before": float(np.median(e[~drove & before])),
+            "learned_before": _median(e[drove & before]),
+            "learned_after": _median(e[drove & later]),
+            "baseline_before": _median(e[~drove & before]),
         }
     return {
         "change_at": change_at,
