@@ -999,8 +999,13 @@ def _identify(args) -> int:
         "periods": periods,
         "missing_periods": int(np.sum(~measured)),
         "dropped_rows": int(np.sum(filled)),
-        # the spread of the periods by the log's clock (0: every period dt)
-        "period_jitter_ms": 0.0 if durations is None else float(np.std(durations - dt)) * 1e3,
+        # the spread of the periods by the log's clock (0: every period dt), over the periods
+        # whose row and the row before are in the log (the others are dt placeholders)
+        "period_jitter_ms": (
+            0.0
+            if durations is None
+            else float(np.std(durations[1:][~filled[1:] & ~filled[:-1]] - dt)) * 1e3
+        ),
         "duration_s": periods * dt,
         "slope_deg": scenario.terrain.slope_deg,
         "model": args.model,
