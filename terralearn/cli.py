@@ -257,6 +257,28 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: The terrain's, the sensor's and the loop's options: the values each may take, as
+#: (flag, test, rule). ``run`` takes one value of each, ``sweep`` a list.
+_RANGES = (
+    ("--slope", lambda v: 0.0 <= v < 60.0, "must be in [0, 60) degrees"),
+    ("--mu-s", lambda v: v >= 0.0, "must be >= 0"),
+    ("--mu-w", lambda v: v >= 0.0, "must be >= 0"),
+    ("--c-s", lambda v: v >= 0.0, "must be >= 0"),
+    ("--c-w", lambda v: v >= 0.0, "must be >= 0"),
+    ("--dropout", lambda v: 0.0 <= v < 1.0, "must be in [0, 1)"),
+    ("--period-jitter", lambda v: 0.0 <= v <= 50.0, "must be in [0, 50] ms"),
+)
+
+
+def _validate_ranges(args) -> None:
+    for flag, ok, rule in _RANGES:
+        given = getattr(args, flag[2:].replace("-", "_"))
+        values = given if isinstance(given, list) else () if given is None else (given,)
+        bad = [v for v in values if not ok(v)]
+        if bad:
+            raise UsageError(f"argument {flag}: {rule}, got {bad[0]}")
+
+
 def _validate_run(args) -> None:
     if args.controller not in CONTROLLERS:
         raise UsageError(
@@ -265,23 +287,7 @@ def _validate_run(args) -> None:
         )
     if args.laps < 1:
         raise UsageError(f"argument --laps: must be >= 1, got {args.laps}")
-    if args.slope is not None and not 0.0 <= args.slope < 60.0:
-        raise UsageError(f"argument --slope: must be in [0, 60) degrees, got {args.slope}")
-    coefficients = (
-        ("--mu-s", args.mu_s),
-        ("--mu-w", args.mu_w),
-        ("--c-s", args.c_s),
-        ("--c-w", args.c_w),
-    )
-    for flag, value in coefficients:
-        if value is not None and value < 0.0:
-            raise UsageError(f"argument {flag}: must be >= 0, got {value}")
-    if args.dropout is not None and not 0.0 <= args.dropout < 1.0:
-        raise UsageError(f"argument --dropout: must be in [0, 1), got {args.dropout}")
-    if args.period_jitter is not None and not 0.0 <= args.period_jitter <= 50.0:
-        raise UsageError(
-            f"argument --period-jitter: must be in [0, 50] ms, got {args.period_jitter}"
-        )
+    _validate_ranges(args)
     _validate_model(args)
     if args.known_friction and args.controller != "ga":
         raise UsageError("argument --known-friction: only with --controller ga")
@@ -671,20 +677,7 @@ def _validate_sweep(args) -> None:
         twice = sorted({key for key in keys if keys.count(key) > 1})
         if twice:
             raise UsageError(f"argument --vary: {twice[0]} given twice")
-    bad = [v for v in args.slope or () if not 0.0 <= v < 60.0]
-    if bad:
-        raise UsageError(f"argument --slope: must be in [0, 60) degrees, got {bad[0]}")
-    lists = (("--mu-s", args.mu_s), ("--mu-w", args.mu_w), ("--c-s", args.c_s), ("--c-w", args.c_w))
-    for flag, values in lists:
-        bad = [v for v in values or () if v < 0.0]
-        if bad:
-            raise UsageError(f"argument {flag}: must be >= 0, got {bad[0]}")
-    bad = [v for v in args.dropout or () if not 0.0 <= v < 1.0]
-    if bad:
-        raise UsageError(f"argument --dropout: must be in [0, 1), got {bad[0]}")
-    bad = [v for v in args.period_jitter or () if not 0.0 <= v <= 50.0]
-    if bad:
-        raise UsageError(f"argument --period-jitter: must be in [0, 50] ms, got {bad[0]}")
+    _validate_ranges(args)
     _validate_model(args)
     if args.out is not None:
         if not args.out.endswith(".parquet"):
