@@ -532,6 +532,12 @@ def _shift(buffer, value):
     return jnp.concatenate([buffer[1:], value[None]], axis=0)
 
 
+def _period_or(period, dt):
+    """A told period's duration [s], or ``dt`` where it is not a positive finite number."""
+    period = jnp.asarray(period, float)
+    return jnp.where(jnp.isfinite(period) & (period > 0), period, dt)
+
+
 class Learner(eqx.Module):
     """The GA learner with the baseline as fallback, as a closed-loop controller.
 
@@ -980,8 +986,7 @@ class Learner(eqx.Module):
         valid = _shift(state.valid, measured)
         history = _shift(state.estimate_history, estimate)
         if timed:
-            period = jnp.asarray(period, float)
-            period = jnp.where(jnp.isfinite(period) & (period > 0), period, ctx.dt)
+            period = _period_or(period, ctx.dt)
         periods = _shift(state.periods, period if timed else jnp.asarray(ctx.dt, float))
         # transitions j-1 -> j exist where both ends are valid
         starts = jnp.concatenate(
@@ -1800,7 +1805,7 @@ class OnlineLearner(eqx.Module):
         dt = self.scenario.dt
         if period is not None:
             period = jnp.asarray(period, float)
-            dt = jnp.where(jnp.isfinite(period) & (period > 0), period, dt)
+            dt = _period_or(period, dt)
         est = jax.lax.cond(
             time == 0,
             lambda: est,
