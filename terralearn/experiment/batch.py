@@ -179,7 +179,9 @@ def compile_sweep(
     compiled = run.lower(terrains, keys).compile()
 
     def go():
-        out = jax.block_until_ready(compiled(terrains, keys))
+        # as NumPy (PRNG keys stay JAX arrays): each slice of a JAX array here, and each a
+        # caller takes of one run, would compile a small program per leaf shape
+        out = jax.device_get(jax.block_until_ready(compiled(terrains, keys)))
         return jax.tree.map(lambda x: x[:total].reshape((T, S) + x.shape[1:]), out)
 
     return go
