@@ -65,10 +65,11 @@ def _median(x) -> float:
     return float(np.median(x)) if np.size(x) else math.nan
 
 
-def run(change_at=150.0, seeds=4, steps=3000, after=None) -> dict:
+def run(change_at=150.0, seeds=4, steps=3000, after=None, probe_after=0.0, probe_time=2.0):
     after = {"mu_s": 3.0, "mu_w": 0.6} if after is None else after
     scenario = changed_scenario(change_at, after)
-    learner = Learner.for_scenario(scenario, LearnerConfig())
+    config = LearnerConfig(probe_after=probe_after, probe_time=probe_time)
+    learner = Learner.for_scenario(scenario, config)
     batch = eqx.filter_jit(
         jax.vmap(lambda k: simulate(scenario, learner, k, jnp.asarray(1e3), steps))
     )
@@ -200,12 +201,15 @@ def main(argv=None) -> int:
     parser.add_argument("--seeds", type=int, default=4)
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--after", type=_after, default={"mu_s": 3.0, "mu_w": 0.6})
+    parser.add_argument("--probe-after", type=float, default=0.0, help="0: probing off")
+    parser.add_argument("--probe-time", type=float, default=2.0)
     args = parser.parse_args(argv)
     if args.seeds < 1:
         parser.error("argument --seeds: must be at least 1")
     if not 0.0 < args.change_at < args.steps * 0.2:
         parser.error("argument --change-at: must fall within the run")
-    print(report(run(args.change_at, args.seeds, args.steps, args.after)))
+    out = run(args.change_at, args.seeds, args.steps, args.after, args.probe_after, args.probe_time)
+    print(report(out))
     return 0
 
 

@@ -96,6 +96,14 @@ class LearnerConfig(eqx.Module):
         unchanged). ``"threshold"``: the two thresholds alone (:meth:`paper`).
     min_learning_time : no switch before this much driving [s] (60: the baseline's wheel-rate
         jumps excite the friction that the smoother learned policy no longer does).
+    probe_after, probe_time : probing, an option (0: off, the default; ``docs/learner.md``
+        section 16). While the learned policy acts, a coefficient reported identifiable
+        whose evidence no step has located for ``probe_after`` [s] (its motion no longer
+        depends on it: the learned policy keeps the wheels from slipping) hands the wheels
+        to the baseline for ``probe_time`` [s], whose wheel-rate steps (Eq. 11) make them
+        slip, so that the data show the ground under them now (a change of terrain among
+        it); at most one probe per ``probe_after``. Static: a run with it off compiles the
+        learner without it.
     stall_time, stall_speed : the stall fallback, an option (docs/learner.md section 6).
         The forward speed ``V . b1`` is smoothed with time constant ``stall_time`` [s]; when
         the learned policy acts and the smoothed speed falls below ``stall_speed`` times the
@@ -242,6 +250,9 @@ class LearnerConfig(eqx.Module):
     fallback_rule: str = eqx.field(static=True, default="compare")
     min_learning_time: float = 60.0
     stall_time: float = 0.0
+    probe_after: float = eqx.field(static=True, default=0.0)
+    probe_time: float = eqx.field(static=True, default=2.0)
+    change_steps: int = eqx.field(static=True, default=5)
     stall_speed: float = 0.25
     identifiable_rel_width: float = 0.05
     interval_floor: float = 0.005
@@ -343,6 +354,11 @@ class LearnerState(eqx.Module):
     learned_active: Bool[Array, ""]
     forward_speed: Float[Array, ""]  # smoothed V . b1 [m/s] (the stall fallback)
     stall_hold: Float[Array, ""]  # time left [s] for the baseline after a stall
+    # probing (an option): driving time [s] since each coefficient was last located or
+    # probed, and the time left [s] for the baseline's probe
+    probe_clock: Float[Array, " D"]
+    probe_hold: Float[Array, ""]
+    gated_run: Float[Array, ""]  # consecutive located steps far outside the located estimate
     first_switch_time: Float[Array, ""]
     switches: Int[Array, ""]
     steps: Int[Array, ""]
@@ -406,6 +422,7 @@ class LearnerInfo(eqx.Module):
     velocity_reset: Bool[Array, ""]  # a challenger's own velocities replaced the stored ones
     located: Bool[Array, " D"]  # the range test: this step's information on each counted
     stalled: Bool[Array, ""]  # the stall fallback holds the baseline in control
+    probing: Bool[Array, ""]  # a probe (an option) holds the baseline in control
 
 
 #: transitions in the residual statistics before a step's evidence is whitened and counted
@@ -784,6 +801,9 @@ class Learner(eqx.Module):
             learned_active=jnp.zeros((), bool),
             forward_speed=jnp.zeros(()),
             stall_hold=jnp.zeros(()),
+            probe_clock=jnp.zeros((D,)),
+            probe_hold=jnp.zeros(()),
+            gated_run=jnp.zeros(()),
             first_switch_time=jnp.asarray(jnp.nan),
             switches=jnp.zeros((), jnp.int32),
             steps=jnp.zeros((), jnp.int32),
@@ -847,7 +867,7 @@ class Learner(eqx.Module):
         b = jnp.sum(gradient, axis=0) + prior_precision * prior_mean
         return A, b
 
-    def _innovation_weight(self, state: LearnerState, J, r, center):
+    def _innovation_weight(self, state: LearnerState, J, r, center, with_far=False):
         """Square root of the innovation gate's weight on each residual component of this
         step's located evidence (whitened ``J`` (C, D), masked to the located coefficients,
         and residual ``r`` (C,), linearised at ``center``): Huber's weight
@@ -878,6 +898,8 @@ class Learner(eqx.Module):
             jnp.maximum(sum(g[d] * P[d, f] * g[f] for d in range(D) for f in range(D)), 0.0)
         )
         scale = jnp.where((bound > 0) & (m0 > bound), bound / jnp.maximum(m0, 1e-30), 1.0)
+        if with_far:
+            return jnp.sqrt(weight * scale), jnp.any(z > k)
         return jnp.sqrt(weight * scale)
 
     def estimates(self, state: LearnerState) -> Estimates:
@@ -1401,17 +1423,33 @@ class Learner(eqx.Module):
             # is within the range factor of what the step itself prefers, so the far
             # linearisations that a conflict discards never entered it
             J_located = jnp.where(located[None, :], J_white, 0.0)
+            weight, far = self._innovation_weight(
+                state, J_located, r0_white, lin_center, with_far=True
+            )
+            changed = jnp.zeros((), bool)
+            gated_run = state.gated_run
+            if c.probe_after > 0:  # static (probing): a change of ground
+                # change_steps located steps in a row far outside what the located evidence
+                # predicts: the ground under the wheels is not the one it was gathered on;
+                # it starts again from this step, in full
+                changed = state.gated_run >= c.change_steps
+                weight = jnp.where(changed, 1.0, weight)
+                counts = jnp.any(located) & finite & counted
+                gated_run = jnp.where(
+                    changed, 0.0, jnp.where(counts, jnp.where(far, gated_run + 1.0, 0.0), gated_run)
+                )
             located_evidence = accumulate(
                 state.located_information,
                 state.located_gradient,
                 state.located_products,
                 state.located_trail,
                 J_located,
-                jnp.zeros((), bool),
-                self._innovation_weight(state, J_located, r0_white, lin_center),
+                changed,
+                weight,
             )
         else:  # every step located: the same evidence
             located_evidence = (information, gradient, score_products, score_trail, gate)
+            gated_run = state.gated_run
         # a step counts towards the interval's degrees of freedom only if it added evidence
         located_count, located_kernel, located_count_trail = accumulate_count(
             state.located_count,
@@ -1575,6 +1613,18 @@ class Learner(eqx.Module):
         forward_speed = jnp.where(parked, jnp.asarray(self.desired_speed, float), forward_speed)
         stalled = stall_hold > 0.5 * ctx.dt  # float rounding of the countdown
         fallback |= stalled
+        probe_clock, probe_hold = state.probe_clock, state.probe_hold
+        probing = jnp.zeros((), bool)
+        if c.probe_after > 0:  # static: off, nothing of it is compiled
+            # a coefficient reported identifiable from evidence no step has located for
+            # probe_after: the baseline's wheel-rate steps make the wheels slip again
+            probe_clock = jnp.where(located & finite, 0.0, probe_clock + ctx.dt)
+            stale = jnp.any(estimates.identifiable & (probe_clock >= c.probe_after))
+            start = state.learned_active & stale & (probe_hold <= 0.5 * ctx.dt)
+            probe_hold = jnp.where(start, c.probe_time, jnp.maximum(probe_hold - ctx.dt, 0.0))
+            probe_clock = jnp.where(start, 0.0, probe_clock)
+            probing = probe_hold > 0.5 * ctx.dt
+            fallback |= probing
         active = jnp.where(state.learned_active, ~fallback, ready & ~fallback)
         learned_action = self.policy.action(acting_gains, obs_learner)
         baseline_action = baseline_policy(self.baseline, observation)
@@ -1662,6 +1712,9 @@ class Learner(eqx.Module):
             learned_active=active,
             forward_speed=forward_speed,
             stall_hold=stall_hold,
+            probe_clock=probe_clock,
+            probe_hold=probe_hold,
+            gated_run=gated_run,
             first_switch_time=first_switch,
             switches=state.switches + switched.astype(jnp.int32),
             steps=state.steps + 1,
@@ -1690,6 +1743,7 @@ class Learner(eqx.Module):
             velocity_reset=trapped,
             located=located & finite,
             stalled=stalled,
+            probing=probing,
         )
         return new_state, action, info
 
