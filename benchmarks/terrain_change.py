@@ -1,7 +1,7 @@
 """The learner on a terrain that changes under it: the paper's ground, then another.
 
 Run: ``python -m benchmarks.terrain_change [--change-at 150] [--seeds 4] [--steps 3000]
-[--after mu_s=3,mu_w=0.6]``.
+[--after mu_s=3,mu_w=0.6] [--probe-after S] [--probe-time S]``.
 
 The truth drives on the paper's terrain (``mu_s = 5``, ``mu_w = 1``) until ``--change-at``
 [s] and on ``--after``'s values from then on (``Patches``: one patch over the whole plane,
@@ -12,7 +12,10 @@ vmapped batch of ``--seeds`` seeds. Per seed: ``mu_w`` reported just before the 
 the new value, the share reported identifiable with an interval that misses it, the share of
 steps whose evidence located ``mu_w`` (the range test, ``docs/learner.md`` section 4) while
 the baseline drove, while the learned policy drove before the change, and after it, and the
-share of steps the learned policy acted after the change. Beside that, for the first seed,
+share of steps the learned policy acted after the change; with ``--probe-after`` (probing,
+``LearnerConfig.probe_after``; 0, the default, off) also the changes of ground the learner
+saw before the change and the first it saw after, and the share of steps a probe held the
+baseline in control. Beside that, for the first seed,
 the one-step pose prediction error from the true state of the truth's own model before and
 after the change, with the old and with the new coefficients (what the motion says about
 them at all): the median over the steps the learned policy drove and over the steps the
@@ -88,6 +91,8 @@ def run(change_at=150.0, seeds=4, steps=3000, after=None, probe_after=0.0, probe
     acted = np.asarray(result.trace.acted) == 1
     resets = np.asarray(result.trace.controller.evidence_reset)
     velocity_resets = np.asarray(result.trace.controller.velocity_reset)
+    ground_changed = np.asarray(result.trace.controller.ground_changed)
+    probing = np.asarray(result.trace.controller.probing)
     rows = []
     for i in range(seeds):
         inside = (low[i] <= new) & (new <= high[i])
@@ -119,6 +124,13 @@ def run(change_at=150.0, seeds=4, steps=3000, after=None, probe_after=0.0, probe
                 "learned_acts_after": float(np.mean(acted[i, post])),
                 "resets_after": int(resets[i, post].sum()),
                 "velocity_resets_after": int(velocity_resets[i, post].sum()),
+                "changes_before": int(ground_changed[i, ~post].sum()),
+                "first_change_after_s": (
+                    float(t[post & ground_changed[i]][0] - change_at)
+                    if (post & ground_changed[i]).any()
+                    else None
+                ),
+                "probing_share": float(np.mean(probing[i])),
             }
         )
     first = jax.tree.map(lambda x: x[0], result.trace)
@@ -142,23 +154,33 @@ def run(change_at=150.0, seeds=4, steps=3000, after=None, probe_after=0.0, probe
         "wall_s": wall,
         "runs": rows,
         "errors": errors,
+        "probe_after": probe_after,
+        "probe_time": probe_time,
     }
 
 
 def report(out: dict) -> str:
     after = ", ".join(f"{k} = {v:g}" for k, v in out["after"].items())
+    learner = "default learner"
+    if out["probe_after"] > 0:
+        learner += (
+            f" with probing (probe_after = {out['probe_after']:g} s,"
+            f" probe_time = {out['probe_time']:g} s)"
+        )
     lines = [
-        f"Paper terrain, then {after} from {out['change_at']:g} s; default learner;"
+        f"Paper terrain, then {after} from {out['change_at']:g} s; {learner};"
         f" {out['seeds']} seeds, {out['steps']} periods ({out['wall_s']:.0f} s with compilation).",
         "",
         "| seed | mu_w before | +10 s | +60 s | +300 s | end [95% CI] | within 5% of the new"
         " value from | CI holds it (after) | identifiable and missing it (after) | mu_w located:"
         " baseline / learned before / after | learned acts (after) | evidence / velocity resets"
-        " (after) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        " (after) | ground changes seen: before / first after | probing (all steps) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for i, r in enumerate(out["runs"]):
         settle = "never" if r["settle_s"] is None else f"+{r['settle_s']:.1f} s"
+        seen = r["first_change_after_s"]
+        first_change = "none" if seen is None else f"+{seen:.1f} s"
         lines.append(
             f"| {i} | {r['before']:.4f} | {r['after_10s']:.4f} | {r['after_60s']:.4f} |"
             f" {r['after_300s']:.4f} | {r['end']:.4f} [{r['end_ci'][0]:.4f}, {r['end_ci'][1]:.4f}]"
@@ -166,6 +188,7 @@ def report(out: dict) -> str:
             f" {r['located_baseline']:.0%} / {r['located_learned_before']:.0%} /"
             f" {r['located_after']:.0%} | {r['learned_acts_after']:.0%} |"
             f" {r['resets_after']} / {r['velocity_resets_after']} |"
+            f" {r['changes_before']} / {first_change} | {r['probing_share']:.0%} |"
         )
     e = out["errors"]
     lines += [

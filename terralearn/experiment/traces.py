@@ -60,6 +60,10 @@ def trace_table(controller: str, seed: int, result, step_times=None, learner=Non
         column["tracking_baseline_pred"] = np.asarray(trace.controller.baseline_tracking[:n])
         # the stall fallback of the same section holds the baseline in control
         column["stalled"] = np.asarray(trace.controller.stalled[:n])
+        # probing (an option, docs/learner.md section 16): a probe holds the baseline in
+        # control; the located evidence started again on other ground
+        column["probing"] = np.asarray(trace.controller.probing[:n])
+        column["ground_changed"] = np.asarray(trace.controller.ground_changed[:n])
     return pa.table(column)
 
 

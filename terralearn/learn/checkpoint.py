@@ -29,10 +29,16 @@ from .._io import atomic_write, checked_header
 
 FORMAT = "terralearn-learner-state"
 #: 2: the learner's state holds each step's period (``LearnerState.periods``); a version 1
-#: file (saved before it) is read with every period ``dt``, which it was
-VERSION = 2
-#: what a file of each older version lacks: leaves (by path) filled with the nominal period
-_ADDED = {1: ("[1].periods",)}
+#: file (saved before it) is read with every period ``dt``, which it was.
+#: 3: the state of probing (``probe_clock``, ``probe_hold``, ``gated_run``, ``identified``:
+#: an option, off by default); an older file is read with them at zero, as a learner
+#: without it holds them
+VERSION = 3
+_PROBING = ("[1].probe_clock", "[1].probe_hold", "[1].gated_run", "[1].identified")
+#: what a file of each older version lacks: leaves (by path), filled as in _FILL
+_ADDED = {1: ("[1].periods", *_PROBING), 2: _PROBING}
+#: the value a missing leaf is filled with: "dt" the nominal period, else a number
+_FILL = {"[1].periods": "dt"}
 
 
 def _is_key(x) -> bool:
@@ -199,7 +205,9 @@ def load(path: str | Path, online):
         with np.load(path, allow_pickle=False) as archive:
             for struct, leaf_path in zip(structs, paths, strict=True):
                 if leaf_path in added:  # not in an older file: what it was then
-                    leaves.append(jnp.full(struct.shape, online.scenario.dt, struct.dtype))
+                    fill = _FILL.get(leaf_path, 0.0)
+                    fill = online.scenario.dt if fill == "dt" else fill
+                    leaves.append(jnp.full(struct.shape, fill, struct.dtype))
                     continue
                 data = archive[f"leaf_{next(saved)}"]
                 if _is_key(struct):

@@ -96,14 +96,17 @@ class LearnerConfig(eqx.Module):
         unchanged). ``"threshold"``: the two thresholds alone (:meth:`paper`).
     min_learning_time : no switch before this much driving [s] (60: the baseline's wheel-rate
         jumps excite the friction that the smoother learned policy no longer does).
-    probe_after, probe_time : probing, an option (0: off, the default; ``docs/learner.md``
-        section 16). While the learned policy acts, a coefficient reported identifiable
-        whose evidence no step has located for ``probe_after`` [s] (its motion no longer
-        depends on it: the learned policy keeps the wheels from slipping) hands the wheels
-        to the baseline for ``probe_time`` [s], whose wheel-rate steps (Eq. 11) make them
-        slip, so that the data show the ground under them now (a change of terrain among
-        it); at most one probe per ``probe_after``. Static: a run with it off compiles the
-        learner without it.
+    probe_after, probe_time, change_steps : probing, an option for ground that may change
+        (``probe_after = 0``: off, the default; ``docs/learner.md`` section 16). While the
+        learned policy acts, a coefficient reported identifiable whose evidence no step has
+        located for ``probe_after`` [s] (the learned policy keeps the wheels from slipping,
+        and then the motion does not depend on the friction) hands the wheels to the
+        baseline for ``probe_time`` [s], whose wheel-rate steps (Eq. 11) make them slip, so
+        that the data show the ground under them now; at most one probe per
+        ``probe_after``. With it, ``change_steps`` located steps in a row that the located
+        estimate predicts far outside the innovation gate (a ground other than the one its
+        evidence was gathered on) restart the located evidence from the next one. Static: a
+        learner with probing off is compiled without it.
     stall_time, stall_speed : the stall fallback, an option (docs/learner.md section 6).
         The forward speed ``V . b1`` is smoothed with time constant ``stall_time`` [s]; when
         the learned policy acts and the smoothed speed falls below ``stall_speed`` times the
@@ -359,6 +362,7 @@ class LearnerState(eqx.Module):
     probe_clock: Float[Array, " D"]
     probe_hold: Float[Array, ""]
     gated_run: Float[Array, ""]  # consecutive located steps far outside the located estimate
+    identified: Bool[Array, " D"]  # reported identifiable at some step of this drive
     first_switch_time: Float[Array, ""]
     switches: Int[Array, ""]
     steps: Int[Array, ""]
@@ -423,6 +427,7 @@ class LearnerInfo(eqx.Module):
     located: Bool[Array, " D"]  # the range test: this step's information on each counted
     stalled: Bool[Array, ""]  # the stall fallback holds the baseline in control
     probing: Bool[Array, ""]  # a probe (an option) holds the baseline in control
+    ground_changed: Bool[Array, ""]  # the located evidence started again (probing's test)
 
 
 #: transitions in the residual statistics before a step's evidence is whitened and counted
@@ -606,6 +611,12 @@ class Learner(eqx.Module):
             raise ValueError(f"control_horizon: {config.control_horizon}; must be at least 1")
         if not 0.0 <= float(config.stall_speed) < 1.0:
             raise ValueError(f"stall_speed: {config.stall_speed}; must be in [0, 1)")
+        if not float(config.probe_after) >= 0.0:
+            raise ValueError(f"probe_after: {config.probe_after}; must be >= 0 (0: off)")
+        if not float(config.probe_time) > 0.0:
+            raise ValueError(f"probe_time: {config.probe_time}; must be > 0")
+        if config.change_steps < 1:
+            raise ValueError(f"change_steps: {config.change_steps}; must be at least 1")
         if not 0.0 <= float(config.interval_floor) < float(config.identifiable_rel_width):
             raise ValueError(
                 f"interval_floor: {config.interval_floor}; must be in [0, identifiable_rel_width)"
@@ -804,6 +815,7 @@ class Learner(eqx.Module):
             probe_clock=jnp.zeros((D,)),
             probe_hold=jnp.zeros(()),
             gated_run=jnp.zeros(()),
+            identified=jnp.zeros((D,), bool),
             first_switch_time=jnp.asarray(jnp.nan),
             switches=jnp.zeros((), jnp.int32),
             steps=jnp.zeros((), jnp.int32),
@@ -1449,7 +1461,7 @@ class Learner(eqx.Module):
             )
         else:  # every step located: the same evidence
             located_evidence = (information, gradient, score_products, score_trail, gate)
-            gated_run = state.gated_run
+            gated_run, changed = state.gated_run, jnp.zeros((), bool)
         # a step counts towards the interval's degrees of freedom only if it added evidence
         located_count, located_kernel, located_count_trail = accumulate_count(
             state.located_count,
@@ -1614,12 +1626,14 @@ class Learner(eqx.Module):
         stalled = stall_hold > 0.5 * ctx.dt  # float rounding of the countdown
         fallback |= stalled
         probe_clock, probe_hold = state.probe_clock, state.probe_hold
-        probing = jnp.zeros((), bool)
+        probing, identified = jnp.zeros((), bool), state.identified
         if c.probe_after > 0:  # static: off, nothing of it is compiled
-            # a coefficient reported identifiable from evidence no step has located for
-            # probe_after: the baseline's wheel-rate steps make the wheels slip again
+            # a coefficient reported identifiable (now, or earlier in the drive: its evidence
+            # started again on other ground) that no step has located for probe_after: the
+            # baseline's wheel-rate steps make the wheels slip again
+            identified = identified | estimates.identifiable
             probe_clock = jnp.where(located & finite, 0.0, probe_clock + ctx.dt)
-            stale = jnp.any(estimates.identifiable & (probe_clock >= c.probe_after))
+            stale = jnp.any(identified & (probe_clock >= c.probe_after))
             start = state.learned_active & stale & (probe_hold <= 0.5 * ctx.dt)
             probe_hold = jnp.where(start, c.probe_time, jnp.maximum(probe_hold - ctx.dt, 0.0))
             probe_clock = jnp.where(start, 0.0, probe_clock)
@@ -1715,6 +1729,7 @@ class Learner(eqx.Module):
             probe_clock=probe_clock,
             probe_hold=probe_hold,
             gated_run=gated_run,
+            identified=identified,
             first_switch_time=first_switch,
             switches=state.switches + switched.astype(jnp.int32),
             steps=state.steps + 1,
@@ -1744,6 +1759,7 @@ class Learner(eqx.Module):
             located=located & finite,
             stalled=stalled,
             probing=probing,
+            ground_changed=changed,
         )
         return new_state, action, info
 

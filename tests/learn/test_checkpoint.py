@@ -84,33 +84,52 @@ def test_files_that_are_not_whole_states_are_refused(saved, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["truncated.npz"]
 
 
-def test_a_version_1_file_reads_with_every_period_the_nominal_one(saved, tmp_path):
-    # version 1 (before LearnerState.periods): the same archive without that array; read
-    # back, every other array is the saved one and the periods are dt, which they were then
+def _older(path, out, version):
+    """``path``'s state as a file of an older ``version`` wrote it: without the probing
+    state (versions 1 and 2) and the periods (version 1)."""
     import io
     import json
 
-    scenario, online, state, path = saved
     with np.load(path, allow_pickle=False) as archive:
         header = json.loads(archive["header"].tobytes())
-        arrays = {name: archive[name] for name in archive.files if name != "header"}
-    index = [entry[0] for entry in header["layout"]].index("[1].periods")
-    old = [arrays[f"leaf_{i}"] for i in range(len(header["layout"])) if i != index]
-    header["version"] = 1
-    header["layout"] = [e for i, e in enumerate(header["layout"]) if i != index]
+        arrays = [archive[f"leaf_{i}"] for i in range(len(header["layout"]))]
+    lacks = {"[1].probe_clock", "[1].probe_hold", "[1].gated_run", "[1].identified"}
+    if version == 1:
+        lacks.add("[1].periods")
+    keep = [i for i, entry in enumerate(header["layout"]) if entry[0] not in lacks]
+    assert len(keep) == len(arrays) - len(lacks)
+    header["layout"] = [header["layout"][i] for i in keep]
+    header["version"] = version
     buffer = io.BytesIO()
-    leaves = {f"leaf_{i}": a for i, a in enumerate(old)}
+    leaves = {f"leaf_{j}": arrays[i] for j, i in enumerate(keep)}
     np.savez(buffer, header=np.frombuffer(json.dumps(header).encode(), np.uint8), **leaves)
-    v1 = tmp_path / "v1.npz"
-    v1.write_bytes(buffer.getvalue())
-    restored, time = online.restore(v1)
+    out.write_bytes(buffer.getvalue())
+    return out
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_an_older_file_reads_with_what_it_lacks_as_it_was_then(saved, tmp_path, version):
+    # version 1 lacks LearnerState.periods (every period was dt then), versions 1 and 2 the
+    # probing state (zero: nothing probed, a learner without probing holds it so); read
+    # back, every other array is the saved one
+    scenario, online, state, path = saved
+    restored, time = online.restore(_older(path, tmp_path / "old.npz", version))
     assert time == pytest.approx(12.4)
-    _same(restored, state)  # the saved periods were dt as well (a fresh state)
+    _same(restored, state)  # the saved state held dt and zeros as well (a fresh one)
     np.testing.assert_array_equal(np.asarray(restored[1].periods), np.float32(scenario.dt))
-    # a version this code does not know is refused, naming it
+    assert not np.asarray(restored[1].identified).any()
+
+
+def test_a_file_of_an_unknown_version_is_refused_naming_it(saved, tmp_path):
+    import json
+
+    scenario, online, state, path = saved
+    old = _older(path, tmp_path / "v2.npz", 2)
+    with np.load(old, allow_pickle=False) as archive:
+        header = json.loads(archive["header"].tobytes())
+        arrays = {name: archive[name] for name in archive.files if name != "header"}
     header["version"] = 99
-    buffer = io.BytesIO()
-    np.savez(buffer, header=np.frombuffer(json.dumps(header).encode(), np.uint8), **leaves)
-    (tmp_path / "v99.npz").write_bytes(buffer.getvalue())
+    bad = tmp_path / "v99.npz"
+    np.savez(bad, header=np.frombuffer(json.dumps(header).encode(), np.uint8), **arrays)
     with pytest.raises(ValueError, match="unsupported terralearn learner state version 99"):
-        online.restore(tmp_path / "v99.npz")
+        online.restore(bad)
