@@ -97,6 +97,7 @@ _POSITIVE = {
     "learner.identifiable_rel_width",
     "learner.evidence_forgetting",
     "learner.smoothing_time",
+    "learner.probe_time",
 }
 #: keys that must be below 1 (a probability that cannot be certain)
 _BELOW_ONE = {"scenario.noise.dropout"}

@@ -95,7 +95,11 @@ def test_run_directory_contents(run_dir):
         )
         assert set(table.column("seed").to_pylist()) == {0, 1}
     ga = pq.read_table(run_dir / "traces" / "ga.parquet")
-    assert {"mu_w_hat", "mu_w_low", "mu_w_high", "K_00", "K_12", "stalled"} <= set(ga.column_names)
+    columns = {"mu_w_hat", "mu_w_low", "mu_w_high", "K_00", "K_12", "stalled", "probing"}
+    assert columns | {"ground_changed"} <= set(ga.column_names)
+    # probing is off by default: no probe, no change of ground
+    assert not any(ga.column("probing").to_pylist())
+    assert not any(ga.column("ground_changed").to_pylist())
     tables = json.loads((run_dir / "tables.json").read_text())
     for name in ("table3", "table4", "table5", "table6"):
         assert name in tables
@@ -143,6 +147,9 @@ CONFIG_ERRORS = [
     ("[learner]\ninnovation_gate = 0.0\n", "learner.innovation_gate"),
     ("[learner]\nrange_factor = 1.0\n", "learner.range_factor"),
     ("[learner]\nrange_test = 1\n", "learner.range_test"),
+    ("[learner]\nprobe_after = -1.0\n", "learner.probe_after"),
+    ("[learner]\nprobe_time = 0.0\n", "learner.probe_time"),
+    ("[learner]\nchange_steps = 0\n", "learner.change_steps"),
     ("[scenario]\nslope_deg = 75.0\n", "scenario.slope_deg"),
     ("[scenario]\nc_w = -3.0\n", "scenario.c_w"),
     ('[learner]\nevidence_center = "mean"\n', "learner.evidence_center"),
