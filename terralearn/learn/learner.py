@@ -98,15 +98,17 @@ class LearnerConfig(eqx.Module):
         jumps excite the friction that the smoother learned policy no longer does).
     probe_after, probe_time, change_steps : probing, an option for ground that may change
         (``probe_after = 0``: off, the default; ``docs/learner.md`` section 16). While the
-        learned policy acts, a coefficient reported identifiable whose evidence no step has
-        located for ``probe_after`` [s] (the learned policy keeps the wheels from slipping,
-        and then the motion does not depend on the friction) hands the wheels to the
-        baseline for ``probe_time`` [s], whose wheel-rate steps (Eq. 11) make them slip, so
-        that the data show the ground under them now; at most one probe per
-        ``probe_after``. With it, ``change_steps`` located steps in a row that the located
-        estimate predicts far outside the innovation gate (a ground other than the one its
-        evidence was gathered on) restart the located evidence from the next one. Static: a
-        learner with probing off is compiled without it.
+        learned policy acts, a coefficient reported identifiable at some step of this drive
+        (now, or before its located evidence started again) that no step has located for
+        ``probe_after`` [s] (the learned policy keeps the wheels from slipping, and then the
+        motion does not depend on the friction) hands the wheels to the baseline for
+        ``probe_time`` [s], whose wheel-rate steps (Eq. 11) make them slip, so that the data
+        show the ground under them now; at most one probe per ``probe_after``. With it,
+        ``change_steps`` located steps in a row that the located estimate predicts outside
+        the innovation gate (a ground other than the one its evidence was gathered on)
+        restart the located evidence from the next one. Both rest on the range test
+        (without it every step counts as located, and nothing is probed). Static: a learner
+        with probing off is compiled without it.
     stall_time, stall_speed : the stall fallback, an option (docs/learner.md section 6).
         The forward speed ``V . b1`` is smoothed with time constant ``stall_time`` [s]; when
         the learned policy acts and the smoothed speed falls below ``stall_speed`` times the
