@@ -1437,15 +1437,17 @@ class Learner(eqx.Module):
             # is within the range factor of what the step itself prefers, so the far
             # linearisations that a conflict discards never entered it
             J_located = jnp.where(located[None, :], J_white, 0.0)
-            weight, far = self._innovation_weight(
-                state, J_located, r0_white, lin_center, with_far=True
-            )
             changed = jnp.zeros((), bool)
             gated_run = state.gated_run
-            if c.probe_after > 0:  # static (probing): a change of ground
+            if c.probe_after <= 0:
+                weight = self._innovation_weight(state, J_located, r0_white, lin_center)
+            else:  # static (probing): a change of ground
                 # change_steps located steps in a row far outside what the located evidence
                 # predicts: the ground under the wheels is not the one it was gathered on;
                 # it starts again from this step, in full
+                weight, far = self._innovation_weight(
+                    state, J_located, r0_white, lin_center, with_far=True
+                )
                 changed = state.gated_run >= c.change_steps
                 weight = jnp.where(changed, 1.0, weight)
                 counts = jnp.any(located) & finite & counted
