@@ -231,6 +231,10 @@ def main(argv=None) -> int:
         parser.error("argument --seeds: must be at least 1")
     if not 0.0 < args.change_at < args.steps * 0.2:
         parser.error("argument --change-at: must fall within the run")
+    if not args.probe_after >= 0.0:
+        parser.error("argument --probe-after: must be >= 0 (0: probing off)")
+    if not args.probe_time > 0.0:
+        parser.error("argument --probe-time: must be > 0")
     out = run(args.change_at, args.seeds, args.steps, args.after, args.probe_after, args.probe_time)
     print(report(out))
     return 0
