@@ -1,13 +1,14 @@
 # terralearn: two set-up commands on a fresh machine with only python3 and make.
 #   make run   -> creates .venv, installs, runs terralearn reproduce (runs/reproduce/)
 #   make test  -> creates .venv, installs with dev extras, runs ruff and the tests
+#                 (all but those marked slow; make test-all runs every test)
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.cache/jax
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS ?= 0.5
 
-.PHONY: run test lint format bench bench-sim clean
+.PHONY: run test test-all lint format bench bench-sim clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -27,7 +28,13 @@ run: $(VENV)/.installed
 test: $(VENV)/.installed-dev
 	$(BIN)/ruff check terralearn tests benchmarks
 	$(BIN)/ruff format --check terralearn tests benchmarks
-	$(BIN)/python -m pytest -n 2 --dist loadgroup -q
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -q $(TEST_SELECT)
+
+# make test leaves out the tests marked slow (closed-loop demonstrations that compile a
+# learner program of their own); make test-all runs every test
+TEST_SELECT ?= -m "not slow"
+test-all:
+	$(MAKE) test TEST_SELECT=
 
 lint: $(VENV)/.installed-dev
 	$(BIN)/ruff check terralearn tests benchmarks

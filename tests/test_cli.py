@@ -141,6 +141,9 @@ def test_run_json_keys(tmp_path):
 
 
 ICY = ("--controller", "ga", "--laps", "1", "--slope", "20", "--mu-s", "3", "--mu-w", "0.6")
+# the tests of the icy drive's command-line run on one worker: its module fixture (a learner
+# run through the command) and the in-process replays of its log are computed once
+ICY_CLI = pytest.mark.xdist_group("icy_cli")
 
 
 @pytest.fixture(scope="module")
@@ -156,6 +159,7 @@ def icy_day_one(shared_program, tmp_path_factory):
     return json.loads(proc.stdout), path, trace
 
 
+@ICY_CLI
 def test_run_ga_json_keys(icy_day_one):
     out, _, _ = icy_day_one
     for key in (
@@ -178,6 +182,7 @@ def test_run_ga_json_keys(icy_day_one):
     assert out["step_ms_p50"] > 0 and out["laps"] == 1
 
 
+@ICY_CLI
 def test_run_ga_trace_holds_what_the_run_reports(icy_day_one):
     import pyarrow.parquet as pq
 
@@ -198,6 +203,7 @@ def test_run_ga_trace_holds_what_the_run_reports(icy_day_one):
     assert np.median(table["step_compute_ms"]) == pytest.approx(out["step_ms_p50"], rel=0.05)
 
 
+@ICY_CLI
 def test_show_prints_what_a_saved_state_had_learned(icy_day_one):
     from terralearn.learn import checkpoint
 
@@ -224,6 +230,7 @@ def test_show_prints_what_a_saved_state_had_learned(icy_day_one):
         assert proc.stderr.startswith("terralearn show: error: argument file: ")
 
 
+@ICY_CLI
 def test_run_ga_saves_its_state_and_a_rover_starts_from_it(icy_day_one, shared_program):
     from terralearn.learn import checkpoint
 
@@ -278,6 +285,7 @@ def _assert_same_state(a, b):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+@ICY_CLI
 def test_run_ga_warm_start_reaches_the_learner_that_runs(icy_day_one, monkeypatch):
     # `--warm-start` and `--warm-evidence` as far as the closed loop: the learner handed to
     # it starts from the file's state (a whole warm run compiles a loop of its own, about a
@@ -489,6 +497,7 @@ def test_sweep_of_the_learner_reports_it_beside_the_baseline():
         assert len(run["K"]) == 6 and run["laps"] == 1
 
 
+@pytest.mark.slow
 def test_sweep_of_the_separated_friction_model():
     # the learner with the viscous and the Coulomb parts apart (docs/learner.md section
     # 14), on a terrain where they are tied (c_w = mu_w = 1, given explicitly: the same
@@ -625,6 +634,7 @@ def _identify_here(capsys, log, *args):
     return json.loads(captured.out)
 
 
+@ICY_CLI
 def test_identify_learns_the_terrain_from_a_drives_log(icy_day_one, tmp_path, capsys):
     # the icy drive's own trace (measured poses and applied actions, the learned policy
     # driving from the switch on) as a rover's log, replayed through the learner: mu_w
@@ -656,6 +666,7 @@ def test_identify_learns_the_terrain_from_a_drives_log(icy_day_one, tmp_path, ca
     assert not rows["mu_w_identifiable"][first - 1]
 
 
+@ICY_CLI
 def test_identify_places_a_log_with_dropped_rows_on_the_control_period_grid(
     icy_day_one, tmp_path, capsys
 ):
@@ -681,6 +692,8 @@ def test_identify_places_a_log_with_dropped_rows_on_the_control_period_grid(
     assert out["mu_w_hat"] == pytest.approx(0.6, rel=0.05)
 
 
+@pytest.mark.slow
+@ICY_CLI
 def test_identify_takes_each_period_from_the_logs_clock(tmp_path, capsys):
     # a baseline lap on the icy terrain whose control loop kept its 0.2 s only to 10 ms
     # (1 sigma): by its time column the replay integrates each period over its own duration

@@ -177,7 +177,8 @@ def test_evidence_the_data_contradict_is_discarded(conflict_ratio, shared_progra
         assert abs(mu_w - 0.6) > 1.0
 
 
-@pytest.mark.parametrize("challengers", [16, 0])
+# without the challengers (and the conflict tests) a program of its own: slow
+@pytest.mark.parametrize("challengers", [16, pytest.param(0, marks=pytest.mark.slow)])
 def test_a_model_propped_up_by_its_own_velocities_is_replaced(challengers, shared_program):
     # The stored velocities are the GA's best's own predictions; with mu_s = 0.65, mu_w = 2
     # they make the wrong model fit the window. Challengers carrying their own velocities get
@@ -206,7 +207,8 @@ def test_a_model_propped_up_by_its_own_velocities_is_replaced(challengers, share
         assert mu_w > 1.5
 
 
-@pytest.mark.parametrize("line_challengers", [15, 0])
+# without the line challengers the sticking test's program (600 periods): slow
+@pytest.mark.parametrize("line_challengers", [15, pytest.param(0, marks=pytest.mark.slow)])
 def test_a_model_that_sticks_where_the_rover_slides_is_led_down_the_line(
     line_challengers, shared_program
 ):
@@ -249,6 +251,7 @@ def test_t_quantile_is_students():
     assert float(t_quantile(jnp.asarray(0.5))) == np.inf
 
 
+@pytest.mark.slow
 def test_a_sticking_coefficient_is_not_claimed(shared_program):
     # Slick terrain (15 deg, mu_s = 2, mu_w = 0.4), seed 7 of benchmarks.learner_eval: the
     # rover's lateral contacts slip on few control periods in 120 s, so the drive bounds
@@ -278,6 +281,11 @@ def test_a_sticking_coefficient_is_not_claimed(shared_program):
     assert bool(est.identifiable[-1, 1])
 
 
+# the tests of the glaze drive's online learner on one worker (its fixture compiles the
+# step with the stall fallback on; split over two, both workers would)
+GLAZE = pytest.mark.xdist_group("glaze_online")
+
+
 @pytest.fixture(scope="module")
 def glaze_online():
     """The online learner on the 30 deg, mu_s = 0.4, mu_w = 0.6 terrain after 61 control
@@ -298,6 +306,7 @@ def glaze_online():
     return online, step, state, measurements
 
 
+@GLAZE
 def test_the_chains_are_scored_only_on_settled_residual_statistics(glaze_online):
     # Just after an evidence reset the residual statistics rest on one transition, and the
     # chains' errors whitened by that variance are 10^4-10^5 times the usual for every chain
@@ -322,6 +331,7 @@ def test_the_chains_are_scored_only_on_settled_residual_statistics(glaze_online)
     assert not np.allclose(np.asarray(kept.chain_velocities), np.asarray(settled.chain_velocities))
 
 
+@GLAZE
 def test_a_learned_policy_that_parks_the_rover_hands_over_to_the_baseline(glaze_online):
     # On this terrain a policy judged over a 1 s horizon can prefer standing still to any
     # move, which slides: two seeds of benchmarks.learner_eval stood 0.2 m off the track for

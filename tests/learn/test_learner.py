@@ -317,6 +317,7 @@ def test_nan_measurement_does_not_corrupt_populations(icy_run):
     assert np.all(np.isfinite(np.asarray(info.estimates.value)))
 
 
+@pytest.mark.slow
 @ONLINE
 def test_the_learner_learns_from_the_actions_the_rover_applied(icy_run):
     # a rover driven by another controller than the learner's own fallback (a safety
@@ -398,6 +399,7 @@ def test_a_user_model_structure_plugs_in_without_touching_the_ga(icy_run):
     assert "mu_w =" in learner.model_equations(result.controller_state)
 
 
+@pytest.mark.slow
 def test_several_generations_per_control_step(icy_run):
     # against the module's one-generation run: same terrain and key, its first 60 s
     scenario, _, r1 = icy_run
@@ -435,6 +437,7 @@ def test_acting_gains_follow_the_best_through_a_first_order_filter(
         assert np.abs(np.diff(acting, axis=0)).max() < np.abs(np.diff(best, axis=0)).max()
 
 
+@pytest.mark.slow
 def test_paper_mode_evidence_identifies_mu_w_through_the_pipelined_probes():
     # The paper mode ranks members by Eq. 4 and builds the evidence from probes whose two-leg
     # chain is split across consecutive steps (docs/learner.md section 12). On a slippery
@@ -478,6 +481,14 @@ def test_a_user_policy_form_plugs_in_and_its_features_are_the_slope_in_the_body_
     with pytest.raises(ValueError, match="gain_weights"):
         gain_weights_for(policy, {("phi", "slope"): 1.0})
 
+
+@pytest.mark.slow
+def test_a_user_policy_form_drives_the_closed_loop_with_its_wider_gain_matrix():
+    from terralearn.learn import SlopeFramePolicy, gain_weights_for
+
+    scenario = Scenario.paper()
+    policy = SlopeFramePolicy()
+    table2 = {("phi", "dV"): 1e-7, ("omega_w", "delta"): 1e-7}
     config = dataclasses.replace(LearnerConfig(), gain_weights=gain_weights_for(policy, table2))
     learner = Learner.for_scenario(scenario, config, policy=policy)
     result = simulate(scenario, learner, jax.random.key(4), jnp.asarray(100.0), 60)
@@ -524,10 +535,13 @@ def test_the_baseline_row_of_the_control_rollouts_drives_the_model_with_eq_11():
     start = jnp.array([p[0] + 0.05, p[1] - 0.04, 0.3, 0.1, 0.5, 0.2])
     args = (learner.model, ctx, learner.policy, theta, jnp.zeros(6), start, track)
     args += (learner.desired_speed, learner.look_ahead, c.control_horizon)
-    got = fit.control_fitness(*args, c.tracking_weights, c.gain_weights, learner.baseline, True)
+    # (each call compiled whole: run op by op, its many small programs take longer)
+    control_fitness = eqx.filter_jit(fit.control_fitness)
+    got = control_fitness(*args, c.tracking_weights, c.gain_weights, learner.baseline, True)
+
     # the same rollout by hand, one Python step at a time
-    state, dt = start, float(ctx.dt)
-    for _ in range(c.control_horizon):
+    @jax.jit
+    def by_hand(state):
         obs = observe(
             track,
             state,
@@ -537,7 +551,11 @@ def test_the_baseline_row_of_the_control_rollouts_drives_the_model_with_eq_11():
             ctx.vehicle.cg_to_rear,
         )
         action = ctx.vehicle.clip_action(baseline_policy(learner.baseline, obs))
-        state = learner.model.predict(theta, state, action, ctx)
+        return learner.model.predict(theta, state, action, ctx)
+
+    state, dt = start, float(ctx.dt)
+    for _ in range(c.control_horizon):
+        state = by_hand(state)
     arc = (
         float(nearest(track, start[:2]).arc) + float(learner.desired_speed) * c.control_horizon * dt
     )
@@ -549,14 +567,14 @@ def test_the_baseline_row_of_the_control_rollouts_drives_the_model_with_eq_11():
     expected = float(np.sum(np.asarray(c.tracking_weights) * errors**2))
     assert float(got) == pytest.approx(expected, rel=1e-4)
     # and it is not the zero-gain policy's rollout
-    zero = fit.control_fitness(*args, c.tracking_weights, c.gain_weights)
+    zero = control_fitness(*args, c.tracking_weights, c.gain_weights)
     assert float(zero) != pytest.approx(expected, rel=1e-2)
     # the start's observation and waypoint, computed once for all candidates, give the same
     origins = fit.rollout_origins(
         track, start, learner.desired_speed, learner.look_ahead, c.control_horizon, ctx
     )
     np.testing.assert_allclose(np.asarray(origins[1][0]), reference, atol=1e-6)
-    given = fit.control_fitness(
+    given = control_fitness(
         *args, c.tracking_weights, c.gain_weights, learner.baseline, True, origins
     )
     assert float(given) == float(got)
@@ -834,6 +852,7 @@ def _drive_online(online, key, steps, jitter, told, seed=0):
     return info.estimates
 
 
+@pytest.mark.slow
 @ONLINE
 def test_a_rover_that_tells_its_jittered_periods_learns_as_on_fixed_ones(icy_run):
     # a control loop that keeps its 0.2 s only to 10 ms (1 sigma): the rover's clock tells

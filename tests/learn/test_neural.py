@@ -11,6 +11,9 @@ from terralearn.scenario import Scenario
 
 SMALL = neural.NetworkConfig(episodes=96, episode_steps=20, train_steps=1500, width=32)
 
+# one worker trains the module's network (split over two, both would)
+pytestmark = pytest.mark.xdist_group("neural")
+
 
 @pytest.fixture(scope="module")
 def scenario():

@@ -15,6 +15,9 @@ from terralearn.learn import Learner, LearnerConfig
 
 CHANGE_AT, PROBE_AFTER, STEPS = 80.0, 10.0, 800  # s, s, periods (160 s)
 
+# one worker computes the module's drive (split over two, both would)
+pytestmark = pytest.mark.xdist_group("probing")
+
 
 @pytest.fixture(scope="module")
 def changed_ground():
