@@ -97,6 +97,10 @@ def evaluate(name, terrain, seeds, laps, config, policy=None, key=0, known_frict
     cover_time, mu_s_ok, spells, far, far_base = [], [], [], [], []
     resets = np.asarray(res.trace.controller.evidence_reset).sum(axis=1)
     escapes = np.asarray(res.trace.controller.velocity_reset).sum(axis=1)
+    # probing (an option; both zero with it off): on these uniform terrains every change of
+    # ground the learner reports is a false alarm
+    probing = np.asarray(res.trace.controller.probing)
+    changes = np.asarray(res.trace.controller.ground_changed).sum(axis=1)
     dt = float(scenario.dt)
     for s in range(seeds):
         n = int(active[s].sum())
@@ -148,6 +152,12 @@ def evaluate(name, terrain, seeds, laps, config, policy=None, key=0, known_frict
     rows["of which velocity-trap escapes, median (max)"] = (
         f"{np.median(escapes):.0f} ({escapes.max()})"
     )
+    if config.probe_after > 0:
+        share = [probing[s, : int(active[s].sum())].mean() for s in range(seeds)]
+        rows["periods probing, median (max)"] = f"{np.median(share):.0%} ({np.max(share):.0%})"
+        rows["changes of ground reported (all false here), median (max)"] = (
+            f"{np.median(changes):.0f} ({changes.max()})"
+        )
     rows["identifiable at end mu_s, mu_w"] = f"{id_end[:, 0].mean():.0%}, {id_end[:, 1].mean():.0%}"
     rows["first switch [s] median (max)"] = _median_max(switch)
     rows["laps completed (min)"] = f"{int(np.min(np.asarray(res.metrics.laps)))}"
