@@ -1,7 +1,5 @@
-"""``benchmarks/best_gains.py``: its on-track start and its argument errors."""
-
-import subprocess
-import sys
+"""``benchmarks/best_gains.py``: its on-track start (argument errors:
+``tests/test_benchmark_cli.py``)."""
 
 import numpy as np
 import pytest
@@ -20,23 +18,3 @@ def test_on_track_start_is_on_the_track_at_the_desired_speed_along_it():
     # moving along the track's driving direction, heading along the velocity
     assert float(np.asarray(near.tangent) @ velocity) == pytest.approx(0.2, abs=1e-3)
     assert np.allclose([np.cos(start[4]), np.sin(start[4])], velocity / 0.2, atol=1e-6)
-
-
-@pytest.mark.parametrize(
-    "args, name",
-    [
-        (["--terrains", "moon"], "--terrains"),
-        (["--objective", "x"], "--objective"),
-        (["--policy", "pid"], "--policy"),
-    ],
-)
-def test_bad_arguments_are_one_line_exit_2(args, name):
-    proc = subprocess.run(
-        [sys.executable, "-m", "benchmarks.best_gains", *args],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert proc.returncode == 2
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and name in lines[0] and "Traceback" not in proc.stderr
