@@ -65,6 +65,13 @@ def gain_controller(policy: GainPolicy, theta) -> PolicyController:
     )
 
 
+def spells_beyond(distance, band=BAND) -> int:
+    """How many separate spells ``|distance|`` (a run's steps in order) spends beyond
+    ``band``."""
+    beyond = np.abs(np.asarray(distance)) > band
+    return int(np.sum(beyond[1:] & ~beyond[:-1]) + (beyond[0] if beyond.size else 0))
+
+
 def on_track_start(scenario: Scenario) -> Scenario:
     """The start moved onto the track's rightmost point, moving up the slope at ``V_d``."""
     point = np.asarray(scenario.track.points)[0]
@@ -154,10 +161,9 @@ def evaluate(terrain, theta, seeds, laps, key, policy):
     for s in range(seeds):
         n = int(np.asarray(res.trace.active[s]).sum())
         d = np.abs(np.asarray(res.trace.distance[s, k60:n]))
-        beyond = d > BAND
-        spells.append(int(np.sum(beyond[1:] & ~beyond[:-1]) + (beyond[0] if d.size else 0)))
+        spells.append(spells_beyond(d))
         far.append(float(d.max()) if d.size else 0.0)
-        out.append(float(beyond.mean()) if d.size else 0.0)
+        out.append(float((d > BAND).mean()) if d.size else 0.0)
     return {
         "laps completed (min)": f"{int(np.asarray(res.metrics.laps).min())}",
         "J_tot fixed K / baseline, median (max)": f"{np.median(ratio):.2f} ({ratio.max():.2f})",

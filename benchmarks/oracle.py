@@ -49,7 +49,7 @@ from terralearn.experiment.loop import PolicyInfo
 from terralearn.experiment.run import baseline_controller
 from terralearn.tracks import nearest, progress_increment
 
-from .best_gains import BAND, on_track_start
+from .best_gains import BAND, on_track_start, spells_beyond
 from .learner_eval import TERRAINS, scenario_for
 
 DISTANCE_SCALE = 0.01  # [m]
@@ -126,7 +126,7 @@ def band_rows(trace, desired_speed, since: float) -> dict:
     t = np.asarray(trace.time)[:n]
     d = np.abs(np.asarray(trace.distance)[:n])[t >= since]
     beyond = d > BAND
-    spells = int(np.sum(beyond[1:] & ~beyond[:-1]) + (beyond[0] if d.size else 0))
+    spells = spells_beyond(d)
     speed = desired_speed - np.asarray(trace.speed_error)[:n][t >= since]
     return {
         "max": float(d.max()) if d.size else 0.0,
