@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 import time
 
 import equinox as eqx
@@ -48,7 +47,7 @@ from terralearn.experiment.run import baseline_controller
 from terralearn.learn import GainPolicy
 from terralearn.learn.fitness import inverse_model
 
-from .learner_eval import POLICIES, TERRAINS, scenario_for
+from .learner_eval import POLICIES, TERRAINS, check_arguments, scenario_for, usage_error
 
 BAND = 0.05  # [m], the band of the control convergence time (docs/learner.md section 8)
 PROGRESS_PENALTY = 100.0  # score per metre driven short of 90% of the training laps
@@ -176,11 +175,6 @@ def evaluate(terrain, theta, seeds, laps, key, policy):
     }
 
 
-def _usage_error(message: str):
-    print(f"best_gains: error: {message}", file=sys.stderr)
-    raise SystemExit(2)
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--terrains", default="skid,glaze")
@@ -196,15 +190,22 @@ def main(argv=None):
     args = parser.parse_args(argv)
     names = args.terrains.split(",")
     objectives = args.objective.split(",")
-    for name in names:
-        if name not in TERRAINS:
-            _usage_error(f"argument --terrains: unknown terrain {name!r}")
+    check_arguments(
+        "best_gains",
+        names,
+        **{
+            f: getattr(args, f)
+            for f in ("generations", "popsize", "train_seeds", "train_laps", "seeds", "laps")
+        },
+    )
     if args.policy not in POLICIES:
-        _usage_error(f"argument --policy: {args.policy!r} is not one of " + ", ".join(POLICIES))
+        usage_error(
+            "best_gains", f"argument --policy: {args.policy!r} is not one of " + ", ".join(POLICIES)
+        )
     policy = POLICIES[args.policy]()
     for objective in objectives:
         if objective not in ("J", "band"):
-            _usage_error(f"argument --objective: {objective!r} is not J or band")
+            usage_error("best_gains", f"argument --objective: {objective!r} is not J or band")
     columns, table = [], {}
     for name in names:
         for objective in objectives:

@@ -10,6 +10,11 @@ flagged, the evidence resets (prior-data conflicts), identifiability flags, firs
 switch time, and J_tot of the learner over the baseline's on the same seeds (both over
 [0, T_f]).
 
+``--truth-substeps`` / ``--truth-sweeps`` integrate the truth more finely than the learner's
+model (which keeps the simulator's default 100 substeps and 4 Gauss-Seidel sweeps per period):
+a model that is not the truth's own discretization, as on a real rover, whose motion is
+continuous (``docs/learner.md`` section 4).
+
 ``--known-friction`` pins the friction model's bounds to the true coefficients (+-0.1%):
 the same learner with identification made perfect, so that what falls short is the control
 side's (policy form, control population, fallback rule), not the identification's.
@@ -21,12 +26,14 @@ import argparse
 import dataclasses
 import json
 import math
+import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from terralearn import Scenario
+from terralearn.dynamics import MoreauStepper
 from terralearn.experiment import default_steps, simulate
 from terralearn.experiment.convergence import control_convergence_time
 from terralearn.experiment.run import baseline_controller
@@ -57,6 +64,23 @@ TERRAINS = {
 POLICIES = {"paper": GainPolicy, "slope-frame": SlopeFramePolicy, "track-frame": TrackFramePolicy}
 
 
+def usage_error(prog: str, message: str):
+    """A benchmark script's argument error: one line on stderr, exit status 2."""
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def check_arguments(prog: str, terrains: list[str], **positive: int):
+    """One-line errors for an unknown terrain name or a count below 1 (``--flag-name``
+    from the keyword ``flag_name``)."""
+    for name in terrains:
+        if name not in TERRAINS:
+            usage_error(prog, f"argument --terrains: unknown terrain {name!r}")
+    for flag, value in positive.items():
+        if value < 1:
+            usage_error(prog, f"argument --{flag.replace('_', '-')}: must be >= 1, got {value}")
+
+
 def _median_max(times) -> str:
     """Median (max) of per-seed times [s], a missing time (NaN: the seed never switched or
     never converged) counted as later than any: "never" where it decides."""
@@ -73,11 +97,26 @@ def scenario_for(terrain: dict) -> Scenario:
     )
 
 
-def evaluate(name, terrain, seeds, laps, config, policy=None, key=0, known_friction=False):
+def evaluate(
+    name,
+    terrain,
+    seeds,
+    laps,
+    config,
+    policy=None,
+    key=0,
+    known_friction=False,
+    truth_stepper: MoreauStepper | None = None,
+):
     scenario = scenario_for(terrain)
+    if truth_stepper is not None:
+        scenario = scenario.replace(stepper=truth_stepper)
     truth = np.array([terrain["mu_s"], terrain["mu_w"]])
     model = FrictionModel.pinned(terrain["mu_s"], terrain["mu_w"]) if known_friction else None
-    learner = Learner.for_scenario(scenario, config, model=model, policy=policy)
+    # the learner's model keeps the default numerics whatever the truth's
+    learner = Learner.for_scenario(
+        scenario, config, model=model, policy=policy, model_stepper=MoreauStepper()
+    )
     steps = default_steps(scenario, laps)
     keys = jax.random.split(jax.random.key(key), seeds)
     laps_arr = jnp.asarray(float(laps))
@@ -200,7 +239,32 @@ def main(argv=None):
         help="pin the friction model's bounds to the true coefficients (+-0.1%%): the control"
         " side alone, as if identification were perfect",
     )
+    default = MoreauStepper()
+    parser.add_argument(
+        "--truth-substeps",
+        type=int,
+        default=default.substeps,
+        help="substeps per control period of the truth's stepper (the learner's model keeps"
+        f" {default.substeps})",
+    )
+    parser.add_argument(
+        "--truth-sweeps",
+        type=int,
+        default=default.sweeps,
+        help="Gauss-Seidel sweeps per substep of the truth's stepper (the learner's model"
+        f" keeps {default.sweeps})",
+    )
     args = parser.parse_args(argv)
+    names = args.terrains.split(",")
+    check_arguments(
+        "learner_eval",
+        names,
+        seeds=args.seeds,
+        laps=args.laps,
+        truth_substeps=args.truth_substeps,
+        truth_sweeps=args.truth_sweeps,
+    )
+    truth_stepper = MoreauStepper(substeps=args.truth_substeps, sweeps=args.truth_sweeps)
     config = LearnerConfig.paper() if args.paper_mode else LearnerConfig()
     overrides = {
         k: jnp.asarray(v, float) if isinstance(v, list) else v
@@ -213,7 +277,6 @@ def main(argv=None):
         penalised = {("phi", "dV"): 1e-7, ("omega_w", "delta"): 1e-7}
         overrides.setdefault("gain_weights", gain_weights_for(policy, penalised))
     config = dataclasses.replace(config, **overrides)
-    names = args.terrains.split(",")
     table = {
         name: evaluate(
             name,
@@ -224,6 +287,7 @@ def main(argv=None):
             policy,
             args.key,
             args.known_friction,
+            truth_stepper,
         )
         for name in names
     }
@@ -231,6 +295,11 @@ def main(argv=None):
     mode = "paper mode" if args.paper_mode else "default"
     if args.known_friction:
         mode += ", known friction"
+    if truth_stepper != default:
+        mode += (
+            f", truth {truth_stepper.substeps} substeps x {truth_stepper.sweeps} sweeps"
+            f" (model {default.substeps} x {default.sweeps})"
+        )
     seeds = f"{args.seeds} seeds" + (f" (key {args.key})" if args.key else "")
     print(f"{seeds}, {args.laps} laps, {mode}, policy {args.policy}")
     print("| | " + " | ".join(f"{n} {TERRAINS[n]}" for n in names) + " |")

@@ -100,9 +100,10 @@ class Model:
                     residual = w_v[i] + np.einsum("nj,jn->n", W[:, i, :], sigma)
                     sigma[i] = np.clip(sigma[i] - residual / W[:, i, i], -bound[i], bound[i])
             u = u_v + np.einsum("in,inp->np", sigma, G)
+            # the trapezoidal pose update of terralearn's stepper (its default)
+            t = h / 2 * (omega + u[:, 2])
+            x, y, psi = x + h / 2 * (vx + u[:, 0]), y + h / 2 * (vy + u[:, 1]), psi + t
             vx, vy, omega = u[:, 0], u[:, 1], u[:, 2]
-            x, y, psi = x + h * vx, y + h * vy, psi + h * omega
-            t = h * omega
             t2 = t * t
             cos_t, sin_t = 1.0 - t2 / 2.0 + t2 * t2 / 24.0, t * (1.0 - t2 / 6.0)
             c, s = c * cos_t - s * sin_t, s * cos_t + c * sin_t

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 import time
 
 import equinox as eqx
@@ -50,7 +49,7 @@ from terralearn.experiment.run import baseline_controller
 from terralearn.tracks import nearest, progress_increment
 
 from .best_gains import BAND, on_track_start, spells_beyond
-from .learner_eval import TERRAINS, scenario_for
+from .learner_eval import TERRAINS, check_arguments, scenario_for
 
 DISTANCE_SCALE = 0.01  # [m]
 SPEED_SCALE = 0.02  # [m/s]
@@ -219,16 +218,6 @@ def evaluate(terrain, seeds, laps, horizon, iterations, substeps, key=0, since=1
     return out, truth_row, compile_s, wall
 
 
-def _usage_error(message: str):
-    print(f"oracle: error: {message}", file=sys.stderr)
-    raise SystemExit(2)
-
-
-def _positive(name, value):
-    if value < 1:
-        _usage_error(f"argument {name}: must be >= 1, got {value}")
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--terrains", default="paper,skid,glaze")
@@ -240,11 +229,11 @@ def main(argv=None):
     parser.add_argument("--key", type=int, default=0, help="the seeds' root key")
     args = parser.parse_args(argv)
     names = args.terrains.split(",")
-    for name in names:
-        if name not in TERRAINS:
-            _usage_error(f"argument --terrains: unknown terrain {name!r}")
-    for flag in ("horizon", "iterations", "substeps", "laps", "seeds"):
-        _positive(f"--{flag}", getattr(args, flag))
+    check_arguments(
+        "oracle",
+        names,
+        **{f: getattr(args, f) for f in ("horizon", "iterations", "substeps", "laps", "seeds")},
+    )
     print(
         f"Oracle MPC: horizon {args.horizon} periods, {args.iterations} Adam steps per period,"
         f" {args.substeps} substeps per period in its model; {args.seeds} seed(s) x"

@@ -2,11 +2,17 @@
 
 The vector field (loads, Jacobian, gravity: :mod:`.vehicle`) is kept apart from this
 integrator, in the way of diffrax. Each substep of length ``h = dt / substeps`` is a
-semi-implicit (symplectic) Euler step with velocity-level implicit friction:
+velocity-level implicit (Moreau) step for the friction:
 
 1. sample the terrain at the current position and time; compute normal loads;
 2. solve the implicit friction problem for ``u+`` (:mod:`.friction`);
-3. advance the pose with the new velocity, ``q+ = q + h u+``.
+3. advance the pose with the mean of the old and new velocity, ``q+ = q + h (u + u+) / 2``
+   (``pose_update="trapezoid"``, the default), or with the new one, ``q+ = q + h u+``
+   (``"euler"``: semi-implicit Euler, terralearn's stepper up to stop 41). The velocity is
+   first order either way (the stick/slip transitions); the pose over one control period
+   is much closer to the continuous motion with the trapezoid, and a learner's model
+   fitted to the continuous motion is biased by the Euler pose update (``docs/model.md``
+   section 3).
 
 The friction problem is solved in body coordinates (velocities along ``b1, b2`` and the
 yaw rate). There the contact Jacobian depends on the steering angle alone, so with the
@@ -119,6 +125,9 @@ def _friction(vehicle: Vehicle, rows, v_rim, mu, h) -> _Friction:
     return _Friction(H_inv, G, coupling, inv_diag, rim_term)
 
 
+POSE_UPDATES = ("trapezoid", "euler")
+
+
 class MoreauStepper(eqx.Module):
     """Velocity-level implicit (Moreau) stepper for the set-valued friction of Eq. 21.
 
@@ -128,10 +137,22 @@ class MoreauStepper(eqx.Module):
         ``dt = 0.2 s``.
     sweeps : projected Gauss-Seidel sweeps per substep (static), warm-started from the
         previous substep.
+    pose_update : ``"trapezoid"`` (default) or ``"euler"`` (static): how a substep
+        advances the pose from the velocities (module docstring).
     """
 
     substeps: int = eqx.field(static=True, default=100)
     sweeps: int = eqx.field(static=True, default=4)
+    pose_update: str = eqx.field(static=True, default="trapezoid")
+
+    def __check_init__(self):
+        if self.pose_update not in POSE_UPDATES:
+            raise ValueError(
+                f"pose_update: {self.pose_update!r} is not one of " + ", ".join(POSE_UPDATES)
+            )
+        for name in ("substeps", "sweeps"):
+            if not getattr(self, name) >= 1:
+                raise ValueError(f"{name}: {getattr(self, name)}; must be at least 1")
 
     def step(
         self, physics: Physics, state: State, action: Action, time: Scalar, dt: Scalar
@@ -172,6 +193,7 @@ class MoreauStepper(eqx.Module):
             c = [c_w, c_s, c_w, c_s]
             return mu, c, _friction(vehicle, rows, v_rim, c, h)
 
+        trapezoid = self.pose_update == "trapezoid"
         uniform = bool(getattr(physics.terrain, "is_uniform", False))
         if uniform:
             terrain0 = physics.terrain.sample(state[:2], time)
@@ -201,10 +223,18 @@ class MoreauStepper(eqx.Module):
             slip = [_dot(rows[i], u) - v_rim[i] for i in range(4)]
             slipping = [jnp.abs(sigma[i]) >= bound[i] for i in range(4)]
             force = [-visc[i] * slip[i] + sigma[i] for i in range(4)]
-            vx, vy = c * u[0] - s * u[1], s * u[0] + c * u[1]
-            new_state = (x + h * vx, y + h * vy, vx, vy, psi + h * u[2], u[2])
-            # rotate (cos psi, sin psi) by h omega: 4th-order Taylor, no trig in the loop
-            t = h * u[2]
+            vx_new, vy_new = c * u[0] - s * u[1], s * u[0] + c * u[1]
+            if trapezoid:
+                dx, dy, t = (
+                    (h / 2) * (vx + vx_new),
+                    (h / 2) * (vy + vy_new),
+                    (h / 2) * (omega + u[2]),
+                )
+            else:
+                dx, dy, t = h * vx_new, h * vy_new, h * u[2]
+            new_state = (x + dx, y + dy, vx_new, vy_new, psi + t, u[2])
+            # rotate (cos psi, sin psi) by the heading's increment t: 4th-order Taylor, no
+            # trig in the loop
             t2 = t * t
             cos_t, sin_t = 1.0 - t2 / 2.0 + t2 * t2 / 24.0, t * (1.0 - t2 / 6.0)
             heading = (c * cos_t - s * sin_t, s * cos_t + c * sin_t)
