@@ -73,3 +73,36 @@ def test_stepper_converges_at_first_order(reference):
         errors.append(np.linalg.norm(states[:, :2] - expected[:, :2], axis=1).max())
     orders = [math.log2(errors[i] / errors[i + 1]) for i in range(2)]
     assert all(0.7 < p < 1.5 for p in orders), (errors, orders)
+
+
+def test_one_period_predictions_of_the_continuous_motion_hold_no_mu_w_bias(reference):
+    # One period predicted from each of the reference's states with its action, by the
+    # default stepper and by the Euler pose update: the least-squares mu_w of those
+    # predictions (mu_s known) is what a learner's model fitted to continuous motion finds.
+    # The Euler update misplaces the pose by ~h/2 times each period's velocity change, the
+    # same sign every period, and mu_w takes it up (-1.6% here); the trapezoid does not.
+    from scipy.optimize import minimize_scalar
+
+    from terralearn.dynamics import Physics, Terrain
+
+    scenario, _, expected = reference
+    starts = jnp.asarray(expected[:-1], jnp.float32)
+    actions = jnp.asarray(_manoeuvre(), jnp.float32)
+    found = {}
+    for pose_update in ("trapezoid", "euler"):
+        stepper = MoreauStepper(pose_update=pose_update)
+
+        @jax.jit
+        def positions(mu_w, stepper=stepper):
+            terrain = Terrain(slope=scenario.terrain.slope, mu_s=scenario.terrain.mu_s, mu_w=mu_w)
+            physics = Physics(vehicle=scenario.vehicle, terrain=terrain, gravity=scenario.gravity)
+            step = lambda s, a: stepper.step(physics, s, a, 0.0, DT)[0]  # noqa: E731
+            return jax.vmap(step)(starts, actions)[:, :2]
+
+        def loss(mu_w):
+            return float(np.sum((np.asarray(positions(mu_w)) - expected[1:, :2]) ** 2))
+
+        best = minimize_scalar(loss, bounds=(0.8, 1.2), method="bounded", options={"xatol": 1e-5})
+        found[pose_update] = best.x / float(scenario.terrain.mu_w) - 1.0
+    assert abs(found["trapezoid"]) < 0.005, found
+    assert found["euler"] < -0.01, found
