@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..control import BaselineParams
+from ..dynamics.stepper import POSE_UPDATES
 from ..learn import LearnerConfig
 from ..learn.neural import NetworkConfig
 from ..scenario import Scenario
@@ -113,6 +114,7 @@ _AT_MOST_ONE = {
 #: keys that must be strictly above 1 (a factor)
 _ABOVE_ONE = {"learner.range_factor"}
 _CHOICES = {
+    "scenario.stepper.pose_update": POSE_UPDATES,
     "learner.fitness": ("window", "paper"),
     "learner.fallback_rule": ("threshold", "compare"),
     "learner.evidence_center": ("auto", "best", "located"),

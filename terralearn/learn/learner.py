@@ -205,7 +205,7 @@ class LearnerConfig(eqx.Module):
         generations re-evaluate both populations on the same data.
     control_substeps : substeps of the model's stepper inside the control fitness (the
         tracking error over ``n`` periods needs far less resolution than the friction
-        identification).
+        identification); its other settings (sweeps, pose update) are the model's.
     control_starts : the control fitness averages over this many recent start states
         (1: the paper's and the default, from the current state only).
     gain_smoothing_time : time constant [s] of a first-order filter between the control
@@ -650,9 +650,9 @@ class Learner(eqx.Module):
             dt=scenario.dt,
             stepper=model_stepper or scenario.stepper,
         )
-        control_context = eqx.tree_at(
-            lambda c: c.stepper, context, MoreauStepper(substeps=config.control_substeps)
-        )
+        # the control rollouts: the model's numerics at fewer substeps
+        control_stepper = dataclasses.replace(context.stepper, substeps=config.control_substeps)
+        control_context = eqx.tree_at(lambda c: c.stepper, context, control_stepper)
         injected = 2 if config.inject_estimate else 1
         dyn = Population(
             lower=model.lower,

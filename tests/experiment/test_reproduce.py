@@ -154,6 +154,8 @@ CONFIG_ERRORS = [
     ("[scenario]\nc_w = -3.0\n", "scenario.c_w"),
     ('[learner]\nevidence_center = "mean"\n', "learner.evidence_center"),
     ("[scenario.vehicle]\nmass = -1.0\n", "scenario.vehicle.mass"),
+    ('[scenario.stepper]\npose_update = "rk4"\n', "scenario.stepper.pose_update"),
+    ("[scenario.stepper]\nsubsteps = 0\n", "scenario.stepper.substeps"),
     ("[network]\nepisodes = 0\n", "network.episodes"),
     ("[tables]\nx = 1\n", "tables"),
     ("[run\n", "invalid TOML"),
@@ -197,7 +199,13 @@ def test_config_parse_applies_every_table():
     config = experiment_config.parse(
         {
             "run": {"seeds": 3},
-            "scenario": {"slope_deg": 20.0, "mu_w": 0.6, "c_w": 2.5, "vehicle": {"mass": 2.0}},
+            "scenario": {
+                "slope_deg": 20.0,
+                "mu_w": 0.6,
+                "c_w": 2.5,
+                "vehicle": {"mass": 2.0},
+                "stepper": {"pose_update": "euler"},
+            },
             "baseline": {"speed_gain": 5.0},
             "learner": {
                 "window": 6,
@@ -209,6 +217,8 @@ def test_config_parse_applies_every_table():
         }
     )
     assert config.run.seeds == 3 and config.baseline.speed_gain == 5.0
+    assert config.scenario.stepper.pose_update == "euler"
+    assert config.to_dict()["scenario"]["stepper"]["pose_update"] == "euler"
     assert abs(float(config.scenario.terrain.slope) - 0.349066) < 1e-5
     assert float(config.scenario.vehicle.mass) == 2.0 and config.learner.window == 6
     # the viscous part apart from the Coulomb mu_w; mu_s's left tied (docs/model.md)

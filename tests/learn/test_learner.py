@@ -865,3 +865,15 @@ def test_a_rover_that_tells_its_jittered_periods_learns_as_on_fixed_ones(icy_run
     value, low, high = (float(x[1]) for x in (est.value, est.low, est.high))
     assert bool(est.identifiable[1]) and low <= 0.6 <= high
     assert value == pytest.approx(0.6, rel=0.01)
+
+
+def test_the_model_numerics_are_the_truths_unless_given_and_the_rollouts_share_them():
+    from terralearn.dynamics import MoreauStepper
+
+    euler = Scenario.paper().replace(stepper=MoreauStepper(sweeps=6, pose_update="euler"))
+    learner = Learner.for_scenario(euler, LearnerConfig(control_substeps=10))
+    assert learner.context.stepper == euler.stepper
+    assert learner.control_context.stepper == MoreauStepper(10, 6, "euler")
+    given = Learner.for_scenario(euler, model_stepper=MoreauStepper())
+    assert given.context.stepper.pose_update == "trapezoid"
+    assert given.control_context.stepper == MoreauStepper(LearnerConfig().control_substeps)
