@@ -15,6 +15,9 @@ model (which keeps the simulator's default 100 substeps and 4 Gauss-Seidel sweep
 a model that is not the truth's own discretization, as on a real rover, whose motion is
 continuous (``docs/learner.md`` section 4).
 
+``--model-pose-update euler`` gives the learner's model the Euler pose update of stop 41 and
+before (the truth keeps the default trapezoid).
+
 ``--known-friction`` pins the friction model's bounds to the true coefficients (+-0.1%):
 the same learner with identification made perfect, so that what falls short is the control
 side's (policy form, control population, fallback rule), not the identification's.
@@ -34,6 +37,7 @@ import numpy as np
 
 from terralearn import Scenario
 from terralearn.dynamics import MoreauStepper
+from terralearn.dynamics.stepper import POSE_UPDATES
 from terralearn.experiment import default_steps, simulate
 from terralearn.experiment.convergence import control_convergence_time
 from terralearn.experiment.run import baseline_controller
@@ -107,15 +111,16 @@ def evaluate(
     key=0,
     known_friction=False,
     truth_stepper: MoreauStepper | None = None,
+    model_stepper: MoreauStepper | None = None,
 ):
     scenario = scenario_for(terrain)
     if truth_stepper is not None:
         scenario = scenario.replace(stepper=truth_stepper)
     truth = np.array([terrain["mu_s"], terrain["mu_w"]])
     model = FrictionModel.pinned(terrain["mu_s"], terrain["mu_w"]) if known_friction else None
-    # the learner's model keeps the default numerics whatever the truth's
+    # the learner's model keeps its own numerics (the default's) whatever the truth's
     learner = Learner.for_scenario(
-        scenario, config, model=model, policy=policy, model_stepper=MoreauStepper()
+        scenario, config, model=model, policy=policy, model_stepper=model_stepper or MoreauStepper()
     )
     steps = default_steps(scenario, laps)
     keys = jax.random.split(jax.random.key(key), seeds)
@@ -254,6 +259,12 @@ def main(argv=None):
         help="Gauss-Seidel sweeps per substep of the truth's stepper (the learner's model"
         f" keeps {default.sweeps})",
     )
+    parser.add_argument(
+        "--model-pose-update",
+        default=default.pose_update,
+        help="the learner's model's pose update, " + " or ".join(POSE_UPDATES) + " (docs/model.md"
+        " section 3; the truth's: the default)",
+    )
     args = parser.parse_args(argv)
     names = args.terrains.split(",")
     check_arguments(
@@ -264,7 +275,14 @@ def main(argv=None):
         truth_substeps=args.truth_substeps,
         truth_sweeps=args.truth_sweeps,
     )
+    if args.model_pose_update not in POSE_UPDATES:
+        usage_error(
+            "learner_eval",
+            f"argument --model-pose-update: {args.model_pose_update!r} is not "
+            + " or ".join(POSE_UPDATES),
+        )
     truth_stepper = MoreauStepper(substeps=args.truth_substeps, sweeps=args.truth_sweeps)
+    model_stepper = MoreauStepper(pose_update=args.model_pose_update)
     config = LearnerConfig.paper() if args.paper_mode else LearnerConfig()
     overrides = {
         k: jnp.asarray(v, float) if isinstance(v, list) else v
@@ -288,6 +306,7 @@ def main(argv=None):
             args.key,
             args.known_friction,
             truth_stepper,
+            model_stepper,
         )
         for name in names
     }
@@ -295,10 +314,11 @@ def main(argv=None):
     mode = "paper mode" if args.paper_mode else "default"
     if args.known_friction:
         mode += ", known friction"
-    if truth_stepper != default:
+    if truth_stepper != default or model_stepper != default:
         mode += (
-            f", truth {truth_stepper.substeps} substeps x {truth_stepper.sweeps} sweeps"
-            f" (model {default.substeps} x {default.sweeps})"
+            f", truth {truth_stepper.substeps} substeps x {truth_stepper.sweeps} sweeps,"
+            f" model {model_stepper.substeps} x {model_stepper.sweeps}"
+            f" ({model_stepper.pose_update} pose update)"
         )
     seeds = f"{args.seeds} seeds" + (f" (key {args.key})" if args.key else "")
     print(f"{seeds}, {args.laps} laps, {mode}, policy {args.policy}")

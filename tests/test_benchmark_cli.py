@@ -16,6 +16,7 @@ import pytest
         ("learner_eval", ["--terrains", "paper,moon"], "--terrains"),
         ("learner_eval", ["--truth-substeps", "0"], "--truth-substeps"),
         ("learner_eval", ["--seeds", "-1"], "--seeds"),
+        ("learner_eval", ["--model-pose-update", "rk4"], "--model-pose-update"),
         ("oracle", ["--terrains", "moon"], "--terrains"),
         ("oracle", ["--horizon", "0"], "--horizon"),
         ("oracle", ["--substeps", "0"], "--substeps"),
