@@ -125,6 +125,8 @@ _SIGNED = {
     "network.refine",
     "learner.challengers",
     "learner.line_challengers",
+    "learner.model_substeps",
+    "learner.model_sweeps",
 }
 
 

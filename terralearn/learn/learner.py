@@ -206,6 +206,11 @@ class LearnerConfig(eqx.Module):
     control_substeps : substeps of the model's stepper inside the control fitness (the
         tracking error over ``n`` periods needs far less resolution than the friction
         identification); its other settings (sweeps, pose update) are the model's.
+    model_substeps, model_sweeps : substeps per control period and Gauss-Seidel sweeps of
+        the learner's model where > 0; 0 (the default): the truth's (the scenario's stepper,
+        or the ``model_stepper`` given to :meth:`Learner.for_scenario`). A rover's learner runs
+        its own numerics; in the simulator, a truth integrated more finely than the model is
+        what a rover's continuous motion is to it (``docs/learner.md`` section 4).
     control_starts : the control fitness averages over this many recent start states
         (1: the paper's and the default, from the current state only).
     gain_smoothing_time : time constant [s] of a first-order filter between the control
@@ -237,6 +242,8 @@ class LearnerConfig(eqx.Module):
     inject_estimate: bool = eqx.field(static=True, default=True)
     generations_per_step: int = eqx.field(static=True, default=1)
     control_substeps: int = eqx.field(static=True, default=20)
+    model_substeps: int = eqx.field(static=True, default=0)
+    model_sweeps: int = eqx.field(static=True, default=0)
     control_starts: int = eqx.field(static=True, default=1)
     state_weights: Float[Array, "6"] = eqx.field(
         default_factory=lambda: jnp.array([1e3, 1e3, 0.0, 0.0, 180.0 / math.pi, 0.0])
@@ -562,6 +569,16 @@ def _period_or(period, dt):
     return jnp.where(jnp.isfinite(period) & (period > 0), period, dt)
 
 
+def _model_numerics(stepper: MoreauStepper, config: LearnerConfig) -> MoreauStepper:
+    """``stepper`` with the config's ``model_substeps`` / ``model_sweeps`` where > 0."""
+    changes = {
+        name: value
+        for name, value in (("substeps", config.model_substeps), ("sweeps", config.model_sweeps))
+        if value > 0
+    }
+    return dataclasses.replace(stepper, **changes) if changes else stepper
+
+
 class Learner(eqx.Module):
     """The GA learner with the baseline as fallback, as a closed-loop controller.
 
@@ -605,7 +622,9 @@ class Learner(eqx.Module):
     ) -> Learner:
         """A learner that knows what a rover's designer knows: its own geometry and mass,
         gravity, the slope (Eq. 16's ``delta``), the track and the desired speed, but not
-        the friction coefficients. ``model_stepper`` defaults to the simulator's own."""
+        the friction coefficients. ``model_stepper`` defaults to the simulator's own;
+        ``config.model_substeps`` and ``config.model_sweeps``, where > 0, replace its
+        substeps and sweeps."""
         config = config or LearnerConfig()
         model = model or FrictionModel()
         policy = policy or GainPolicy()
@@ -617,6 +636,9 @@ class Learner(eqx.Module):
             raise ValueError(f"probe_after: {config.probe_after}; must be >= 0 (0: off)")
         if not float(config.probe_time) > 0.0:
             raise ValueError(f"probe_time: {config.probe_time}; must be > 0")
+        for name in ("model_substeps", "model_sweeps"):
+            if getattr(config, name) < 0:
+                raise ValueError(f"{name}: {getattr(config, name)}; must be >= 0 (0: the truth's)")
         if config.change_steps < 1:
             raise ValueError(f"change_steps: {config.change_steps}; must be at least 1")
         if not 0.0 <= float(config.interval_floor) < float(config.identifiable_rel_width):
@@ -648,7 +670,7 @@ class Learner(eqx.Module):
             gravity=scenario.gravity,
             slope=scenario.terrain.slope,
             dt=scenario.dt,
-            stepper=model_stepper or scenario.stepper,
+            stepper=_model_numerics(model_stepper or scenario.stepper, config),
         )
         # the control rollouts: the model's numerics at fewer substeps
         control_stepper = dataclasses.replace(context.stepper, substeps=config.control_substeps)

@@ -156,6 +156,7 @@ CONFIG_ERRORS = [
     ("[scenario.vehicle]\nmass = -1.0\n", "scenario.vehicle.mass"),
     ('[scenario.stepper]\npose_update = "rk4"\n', "scenario.stepper.pose_update"),
     ("[scenario.stepper]\nsubsteps = 0\n", "scenario.stepper.substeps"),
+    ("[learner]\nmodel_substeps = -1\n", "learner.model_substeps"),
     ("[network]\nepisodes = 0\n", "network.episodes"),
     ("[tables]\nx = 1\n", "tables"),
     ("[run\n", "invalid TOML"),
@@ -204,10 +205,11 @@ def test_config_parse_applies_every_table():
                 "mu_w": 0.6,
                 "c_w": 2.5,
                 "vehicle": {"mass": 2.0},
-                "stepper": {"pose_update": "euler"},
+                "stepper": {"pose_update": "euler", "substeps": 400},
             },
             "baseline": {"speed_gain": 5.0},
             "learner": {
+                "model_substeps": 100,
                 "window": 6,
                 "challengers": 0,
                 "range_test": False,
@@ -218,6 +220,7 @@ def test_config_parse_applies_every_table():
     )
     assert config.run.seeds == 3 and config.baseline.speed_gain == 5.0
     assert config.scenario.stepper.pose_update == "euler"
+    assert config.scenario.stepper.substeps == 400 and config.learner.model_substeps == 100
     assert config.to_dict()["scenario"]["stepper"]["pose_update"] == "euler"
     assert abs(float(config.scenario.terrain.slope) - 0.349066) < 1e-5
     assert float(config.scenario.vehicle.mass) == 2.0 and config.learner.window == 6

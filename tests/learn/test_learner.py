@@ -877,3 +877,11 @@ def test_the_model_numerics_are_the_truths_unless_given_and_the_rollouts_share_t
     given = Learner.for_scenario(euler, model_stepper=MoreauStepper())
     assert given.context.stepper.pose_update == "trapezoid"
     assert given.control_context.stepper == MoreauStepper(LearnerConfig().control_substeps)
+    # from the configuration (what a TOML file can set): a truth finer than the model
+    finer = Scenario.paper().replace(stepper=MoreauStepper(substeps=800, sweeps=16))
+    config = LearnerConfig(model_substeps=100, model_sweeps=4)
+    assert Learner.for_scenario(finer, config).context.stepper == MoreauStepper()
+    half = Learner.for_scenario(finer, LearnerConfig(model_substeps=400)).context.stepper
+    assert half == MoreauStepper(substeps=400, sweeps=16)
+    with pytest.raises(ValueError, match="model_sweeps"):
+        Learner.for_scenario(finer, LearnerConfig(model_sweeps=-1))
