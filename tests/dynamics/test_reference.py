@@ -79,8 +79,9 @@ def test_one_period_predictions_of_the_continuous_motion_hold_no_mu_w_bias(refer
     # One period predicted from each of the reference's states with its action, by the
     # default stepper and by the Euler pose update: the least-squares mu_w of those
     # predictions (mu_s known) is what a learner's model fitted to continuous motion finds.
-    # The Euler update misplaces the pose by ~h/2 times each period's velocity change, the
-    # same sign every period, and mu_w takes it up (-1.6% here); the trapezoid does not.
+    # The Euler update places the pose h/2 times each period's velocity change further, in
+    # proportion to the period's net force, and mu_w takes it up (-1.6% here); the trapezoid
+    # does not (docs/model.md section 3).
     from scipy.optimize import minimize_scalar
 
     from terralearn.dynamics import Physics, Terrain
