@@ -128,13 +128,18 @@ def nearest(track: Track, position: Point) -> TrackPoint:
     tangent = delta[i] / seg_len[i]
     offset = position - proj[i]
     side = tangent[0] * offset[1] - tangent[1] * offset[0]
-    distance = jnp.sqrt(dist2[i])
+    # on the track itself the square root's derivative is infinite (and the gradient of
+    # the distance NaN): there the distance is ``side``, also 0, whose derivative is the
+    # left normal (the same values everywhere; the derivative only on the track changes)
+    on_track = dist2[i] == 0
+    distance = jnp.sqrt(jnp.where(on_track, 1.0, dist2[i]))
+    signed = jnp.where(side >= 0, distance, -distance)
     arc = jnp.mod(track.arc[i] + t[i] * seg_len[i], track.length)
     return TrackPoint(
         point=proj[i],
         arc=arc,
         tangent=tangent,
-        signed_distance=jnp.where(side >= 0, distance, -distance),
+        signed_distance=jnp.where(on_track, side, signed),
     )
 
 

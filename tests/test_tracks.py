@@ -36,6 +36,32 @@ def test_nearest_point_agrees_with_dense_sampling_and_sign_convention():
     assert float(near.signed_distance) == pytest.approx(-0.3, abs=1e-4)
 
 
+def test_signed_distance_has_finite_gradients_on_the_track():
+    # on a vertex the distance is exactly 0, where the square root's derivative is
+    # infinite; the gradient there is the left normal and that of the squared distance 0
+    track = Track.ellipse()
+    signed = lambda q: nearest(track, q).signed_distance  # noqa: E731
+    points = np.asarray(track.points)
+    vertex = track.points[3]
+    assert float(signed(vertex)) == 0.0
+    # the left normal of one of the two segments that meet there (the nearest's first)
+    gradient = np.asarray(jax.grad(signed)(vertex))
+    normals = []
+    for a, b in ((points[2], points[3]), (points[3], points[4])):
+        tangent = (b - a) / np.linalg.norm(b - a)
+        normals.append(np.array([-tangent[1], tangent[0]]))
+    assert min(np.abs(gradient - n).max() for n in normals) < 1e-6, (gradient, normals)
+    np.testing.assert_array_equal(np.asarray(jax.grad(lambda q: signed(q) ** 2)(vertex)), 0.0)
+    # off the track the gradient is the unit normal, as central differences give it
+    q = vertex + 0.5 * (track.points[4] - vertex) + jnp.array([0.0, 0.02])
+    numeric = [
+        (float(signed(q + e)) - float(signed(q - e))) / 2e-3
+        for e in (jnp.array([1e-3, 0.0]), jnp.array([0.0, 1e-3]))
+    ]
+    np.testing.assert_allclose(np.asarray(jax.grad(signed)(q)), numeric, atol=2e-3)
+    assert float(np.linalg.norm(np.asarray(jax.grad(signed)(q)))) == pytest.approx(1.0, abs=1e-5)
+
+
 def test_look_ahead_and_progress_wrap_around():
     track = Track.ellipse()
     length = float(track.length)
