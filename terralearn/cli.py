@@ -667,8 +667,14 @@ def _validate_sweep(args) -> None:
     if args.first_seed < 0:
         raise UsageError(f"argument --first-seed: must be >= 0, got {args.first_seed}")
     _validate_learner_name(args)
-    if args.cores is not None and args.cores < 1:
-        raise UsageError(f"argument --cores: must be >= 1, got {args.cores}")
+    if args.cores is not None:
+        usable = len(os.sched_getaffinity(0))
+        if args.cores < 1:
+            raise UsageError(f"argument --cores: must be >= 1, got {args.cores}")
+        if args.cores > usable:
+            raise UsageError(
+                f"argument --cores: {args.cores} exceeds the {usable} core(s) this process may use"
+            )
     _validate_warm_start(args)
     if args.vary:
         if args.controller != "ga":

@@ -1,6 +1,7 @@
 import contextlib
 import io
 import json
+import os
 import subprocess
 import sys
 
@@ -371,6 +372,7 @@ def test_nn_trains_saves_and_reloads_the_same_network(tmp_path):
         (["--laps", "0"], "--laps"),
         (["--chunk", "0"], "--chunk"),
         (["--cores", "0"], "--cores"),
+        (["--cores", "4096"], "--cores"),
         (["--first-seed", "-1"], "--first-seed"),
         (["--slope", "10,75"], "--slope"),
         (["--slope", "10,x"], "--slope"),
@@ -412,10 +414,11 @@ def test_sweep_writes_one_row_per_run_and_each_is_that_single_run(tmp_path):
     out = tmp_path / "sweep.parquet"
     args = ["--controller", "baseline", "--seeds", "2", "--first-seed", "3", "--laps", "1"]
     args += ["--slope", "30,20", "--mu-w", "1,0.6", "--dropout", "0,0.3", "--period-jitter", "0,10"]
-    args += ["--cores", "2", "--out", str(out)]
+    cores = min(2, len(os.sched_getaffinity(0)))  # --cores may not exceed them
+    args += ["--cores", str(cores), "--out", str(out)]
     proc = _run("sweep", *args)
     assert proc.returncode == 0, proc.stderr
-    assert "2 device(s)" in proc.stdout and f"wrote {out}" in proc.stdout
+    assert f"{cores} device(s)" in proc.stdout and f"wrote {out}" in proc.stdout
     rows = pq.read_table(out).to_pylist()
     assert len(rows) == 32  # 2 slopes x 1 mu_s x 2 mu_w x 2 dropout rates x 2 jitters, x 2 seeds
     assert {(r["slope_deg"], r["mu_w"], r["dropout"], r["seed"]) for r in rows} == {
