@@ -18,10 +18,10 @@ warm-started from the previous period's plan shifted by one period; it applies t
 first action. It acts on the estimator's state in the ordinary closed loop
 (``terralearn.experiment.simulate``: Table 1's noise, the estimator, the same start and
 noise draws as the baseline it is compared with), from the on-track start of
-``best_gains.py``; and once more on the true state, without sensing (:func:`truth_loop`):
-what it does when its state too is known. Its model is the truth's with ``substeps``
-substeps per period (the truth's own: 100; fewer act like a lower ``mu_w``,
-``docs/learner.md`` section 3).
+``best_gains.py``; and once more on the true state, without sensing
+(``Scenario.known_state``): what it does when its state too is known. Its model is the
+truth's with ``substeps`` substeps per period (the truth's own: 100; fewer act like a lower
+``mu_w``, ``docs/learner.md`` section 3).
 
 A controller that finds a way to hold the track shows that the terrain allows it; one that
 does not shows nothing about the terrain (the planner is local and its horizon finite). It
@@ -42,11 +42,10 @@ import numpy as np
 import optax
 
 from terralearn import Scenario
-from terralearn.control import observe
 from terralearn.experiment import default_steps, simulate
 from terralearn.experiment.loop import PolicyInfo
 from terralearn.experiment.run import baseline_controller
-from terralearn.tracks import nearest, progress_increment
+from terralearn.tracks import nearest
 
 from .best_gains import BAND, on_track_start, spells_beyond
 from .learner_eval import TERRAINS, check_arguments, scenario_for
@@ -136,52 +135,6 @@ def band_rows(trace, desired_speed, since: float) -> dict:
     }
 
 
-class TruthTrace(eqx.Module):
-    """What :func:`band_rows` reads of a run in which the controller sees the true state."""
-
-    time: jax.Array
-    distance: jax.Array
-    speed_error: jax.Array
-    active: jax.Array
-
-
-def truth_loop(scenario: Scenario, controller, laps, steps: int) -> TruthTrace:
-    """The closed loop without sensing: ``controller`` acts on the observation of the true
-    state (no noise, no estimator), the truth stepping as in every run."""
-    track = scenario.track
-
-    def body(carry, k):
-        truth, plan, arc, travelled = carry
-        obs = observe(
-            track,
-            truth,
-            scenario.desired_speed,
-            scenario.look_ahead,
-            scenario.terrain.slope,
-            scenario.vehicle.cg_to_rear,
-        )
-        t = k * scenario.dt
-        plan, action, _ = controller.step(plan, obs, t)
-        action = scenario.vehicle.clip_action(action)
-        near = nearest(track, truth[:2])
-        travelled = travelled + progress_increment(track, arc, near.arc)
-        b1 = jnp.stack([jnp.cos(truth[4]), jnp.sin(truth[4])])
-        record = TruthTrace(
-            time=t,
-            distance=near.signed_distance,
-            speed_error=scenario.desired_speed - truth[2:4] @ b1,
-            active=travelled < laps * track.length,
-        )
-        truth, _ = scenario.stepper.step(scenario.physics, truth, action, t, scenario.dt)
-        return (truth, plan, near.arc, travelled), record
-
-    truth0 = jnp.asarray(scenario.start, float)
-    plan0 = controller.init(None, None)
-    carry0 = (truth0, plan0, nearest(track, truth0[:2]).arc, jnp.zeros((), float))
-    _, trace = jax.lax.scan(body, carry0, jnp.arange(steps, dtype=truth0.dtype))
-    return trace
-
-
 def evaluate(terrain, seeds, laps, horizon, iterations, substeps, key=0, since=10.0):
     """The oracle and the baseline from the on-track start on ``seeds`` seeds, in the
     closed loop; and the oracle on the true state (one run: it draws no noise)."""
@@ -191,10 +144,11 @@ def evaluate(terrain, seeds, laps, horizon, iterations, substeps, key=0, since=1
     steps = default_steps(scenario, laps)
     target = jnp.asarray(float(laps))
     keys = jax.random.split(jax.random.key(key), seeds)
-    # the lap at about V_d, with room for a slower one: a scan runs every step it is given
+    # the lap at about V_d, with room for a slower one
     truth_steps = default_steps(scenario, laps, time_factor=1.5)
-    truth = jax.jit(lambda: truth_loop(scenario, oracle, target, truth_steps))()
-    truth_row = band_rows(truth, float(scenario.desired_speed), since)
+    known = scenario.replace(known_state=True)
+    truth = jax.jit(lambda: simulate(known, oracle, jax.random.key(key), target, truth_steps))()
+    truth_row = band_rows(truth.trace, float(scenario.desired_speed), since)
     start = time.perf_counter()
     run = jax.jit(jax.vmap(lambda k: simulate(scenario, oracle, k, target, steps)))
     run = run.lower(keys).compile()

@@ -49,6 +49,10 @@ class Scenario(eqx.Module):
         ``+-dt / 2``; the measurement that ends it is taken then, and the rover's clock
         tells the estimator and the controller its duration (``docs/model.md`` section 7).
         Not in the paper (0, the default: every period lasts ``dt``).
+    known_state : whether the controllers are told the true state instead of the
+        estimator's (static; default ``False``). A diagnostic, not a rover: what a
+        controller does when sensing is perfect. The measurements are still drawn and
+        recorded; the estimator is not run and the trace's ``estimate`` is the truth.
     """
 
     vehicle: Vehicle = eqx.field(default_factory=Vehicle)
@@ -65,6 +69,7 @@ class Scenario(eqx.Module):
     )
     stepper: MoreauStepper = eqx.field(default_factory=MoreauStepper)
     period_jitter: float | Float[Array, ""] = 0.0
+    known_state: bool = eqx.field(static=True, default=False)
 
     @property
     def jittered(self) -> bool:
@@ -120,10 +125,11 @@ class Scenario(eqx.Module):
             n: changes.pop(n) for n in ("slope", "mu_s", "mu_w", "c_s", "c_w") if n in changes
         }
         terrain = dataclasses.replace(self.terrain, **shortcuts) if shortcuts else self.terrain
+        static = {n: changes.pop(n) for n in ("known_state",) if n in changes}
         out = eqx.tree_at(lambda s: s.terrain, self, terrain)
         for name, value in changes.items():
             out = eqx.tree_at(lambda s, n=name: getattr(s, n), out, value)
-        return out
+        return dataclasses.replace(out, **static) if static else out
 
 
 def rollout(

@@ -1,6 +1,6 @@
 """``benchmarks/oracle.py``: the planner's cost is the simulator's, its steps lower it within
-the actuator limits, and its true-state loop steps the truth (argument errors:
-``tests/test_benchmark_cli.py``)."""
+the actuator limits (its true-state run, ``Scenario.known_state``:
+``tests/experiment/test_loop.py``; argument errors: ``tests/test_benchmark_cli.py``)."""
 
 import dataclasses
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from benchmarks.best_gains import TERRAINS, on_track_start, scenario_for
-from benchmarks.oracle import DISTANCE_SCALE, SPEED_SCALE, OracleMPC, truth_loop
+from benchmarks.oracle import DISTANCE_SCALE, SPEED_SCALE, OracleMPC
 from terralearn.scenario import rollout
 from terralearn.tracks import nearest
 
@@ -51,17 +51,3 @@ def test_planning_lowers_the_cost_and_keeps_to_the_actuator_limits(oracle):
     assert after < 0.5 * before
     limits = np.array([float(model.vehicle.max_steer), float(model.vehicle.max_wheel_rate)])
     assert np.all(np.abs(np.asarray(plan)) <= limits + 1e-6)
-
-
-def test_the_true_state_loop_steps_the_truth_with_the_actions_it_is_given():
-    from terralearn.experiment.loop import PolicyController
-
-    scenario = on_track_start(scenario_for(TERRAINS["skid"]))
-    action = jnp.array([0.2, 2.5])
-    steady = PolicyController(lambda params, obs: action, eqx.nn.Identity())
-    trace = eqx.filter_jit(truth_loop)(scenario, steady, 1.0, 12)
-    states = rollout(scenario, scenario.start, jnp.tile(action, (12, 1)))
-    want = [float(nearest(scenario.track, s[:2]).signed_distance) for s in states[:12]]
-    assert np.allclose(np.asarray(trace.distance), want, atol=1e-6)
-    assert np.allclose(np.asarray(trace.time), 0.2 * np.arange(12), atol=1e-6)
-    assert np.all(np.asarray(trace.active))  # 12 periods are far from a lap

@@ -79,7 +79,7 @@ class ExperimentConfig:
         }
 
 
-_SCENARIO_SCALARS = ("gravity", "dt", "desired_speed", "look_ahead", "period_jitter")
+_SCENARIO_SCALARS = ("gravity", "dt", "desired_speed", "look_ahead", "period_jitter", "known_state")
 _SCENARIO_TABLES = ("vehicle", "noise", "estimator", "stepper")
 #: keys that must be strictly positive (everything else numeric: >= 0)
 _POSITIVE = {
@@ -229,7 +229,7 @@ def _scenario(table: dict) -> Scenario:
         elif key in ("mu_s", "mu_w", "c_s", "c_w"):
             changes[key] = jnp.asarray(_check_number(full, value, 0.0))
         elif key in _SCENARIO_SCALARS:
-            changes[key] = _check_number(full, value, 0.0)
+            changes[key] = _check_number(full, value, getattr(scenario, key))
         else:
             changes[key] = _replace(full, getattr(scenario, key), value)
     dt = float(changes.get("dt", scenario.dt))

@@ -13,6 +13,8 @@ this period's pose reading arrived (``SensorNoise.dropout`` loses some); one tha
 ``takes_period = True`` gets ``period=`` where the periods vary (``Scenario.period_jitter``):
 the duration of the period that ended with this measurement, by the rover's clock.
 :class:`PolicyController` wraps a stateless ``policy(params, observation)``.
+With ``Scenario.known_state`` the controller observes the true state instead of the
+estimator's (a diagnostic: perfect sensing; the estimator is not run).
 The whole loop is compiled, and jits and vmaps over seeds and scenarios. It stops one
 step after the lap target is reached (a ``jax.lax.while_loop`` over preallocated trace
 buffers of length ``steps``); that step and all later entries have ``active = False``
@@ -126,7 +128,8 @@ def closed_loop(
     ``laps`` may be traced. ``observe_slope`` [rad] is the slope controllers are told
     (default: the true base slope). Returns the :class:`Trace`, the final controller
     state and the final estimator state (after the last recorded step, at
-    ``max(trace.time)``). Jit and vmap over ``key`` and over the scenario's leaves.
+    ``max(trace.time)``; its initial state where ``scenario.known_state``). Jit and vmap
+    over ``key`` and over the scenario's leaves.
     """
     physics = scenario.physics
     track = scenario.track
@@ -151,7 +154,9 @@ def closed_loop(
     carry0 = _Carry(
         truth=truth0,
         estimator=est0,
-        controller=controller.init(key_controller, make_observation(est0.mean)),
+        controller=controller.init(
+            key_controller, make_observation(truth0 if scenario.known_state else est0.mean)
+        ),
         arc=nearest(track, truth0[:2]).arc,
         travelled=jnp.zeros((), float),
         clock=jnp.zeros((), float),
@@ -170,12 +175,17 @@ def closed_loop(
         # a reading may be lost (not the first: the filter starts from it)
         dropped = sensing.drop(jax.random.fold_in(noise_key, 1), scenario.noise, z)
         z = jnp.where(index > 0, dropped, z)
-        est = jax.lax.cond(
-            index == 0,
-            lambda: carry.estimator,
-            lambda: sensing.update(scenario.estimator, carry.estimator, z, elapsed),
-        )
-        obs = make_observation(est.mean)
+        if scenario.known_state:
+            est = carry.estimator
+            estimate = truth
+        else:
+            est = jax.lax.cond(
+                index == 0,
+                lambda: carry.estimator,
+                lambda: sensing.update(scenario.estimator, carry.estimator, z, elapsed),
+            )
+            estimate = est.mean
+        obs = make_observation(estimate)
         # a learner takes no evidence from a period whose reading was lost
         told = {"measured": jnp.all(jnp.isfinite(z))} if takes(controller, "measured") else {}
         if jittered and takes(controller, "period"):
@@ -198,7 +208,7 @@ def closed_loop(
             period=jnp.asarray(elapsed, float),
             truth=truth,
             measurement=z,
-            estimate=est.mean,
+            estimate=estimate,
             reference=near.point,
             action=action,
             distance=near.signed_distance,

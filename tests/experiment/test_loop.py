@@ -67,6 +67,31 @@ def test_same_seed_same_numbers():
     np.testing.assert_array_equal(np.asarray(a.trace.truth), np.asarray(b.trace.truth))
 
 
+def test_known_state_drive_is_the_truths_alone():
+    # told the true state, the controller's drive no longer depends on the noise draws:
+    # two keys give the same truth and actions, and the trace's estimate is the truth
+    scenario = Scenario.paper().replace(known_state=True)
+    controller = baseline_controller()
+    runs = [
+        simulate(scenario, controller, jax.random.key(k), jnp.asarray(1.0), 150) for k in (1, 2)
+    ]
+    for a in ("truth", "action"):
+        np.testing.assert_array_equal(
+            np.asarray(getattr(runs[0].trace, a)), np.asarray(getattr(runs[1].trace, a))
+        )
+    trace = runs[0].trace
+    np.testing.assert_array_equal(np.asarray(trace.estimate), np.asarray(trace.truth))
+    assert not np.array_equal(
+        np.asarray(runs[0].trace.measurement), np.asarray(runs[1].trace.measurement)
+    )
+    # with the estimator the same keys drive apart
+    noisy = [
+        simulate(Scenario.paper(), controller, jax.random.key(k), jnp.asarray(1.0), 150)
+        for k in (1, 2)
+    ]
+    assert not np.array_equal(np.asarray(noisy[0].trace.action), np.asarray(noisy[1].trace.action))
+
+
 def test_rollout_shape_jit_vmap():
     scenario = Scenario.paper()
     actions = jnp.tile(jnp.array([0.1, 1.0]), (7, 1))

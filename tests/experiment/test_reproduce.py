@@ -152,6 +152,8 @@ CONFIG_ERRORS = [
     ("[learner]\nchange_steps = 0\n", "learner.change_steps"),
     ("[scenario]\nslope_deg = 75.0\n", "scenario.slope_deg"),
     ("[scenario]\nc_w = -3.0\n", "scenario.c_w"),
+    ("[scenario]\nknown_state = 1\n", "scenario.known_state"),
+    ("[scenario]\ndt = true\n", "scenario.dt"),
     ('[learner]\nevidence_center = "mean"\n', "learner.evidence_center"),
     ("[scenario.vehicle]\nmass = -1.0\n", "scenario.vehicle.mass"),
     ('[scenario.stepper]\npose_update = "rk4"\n', "scenario.stepper.pose_update"),
@@ -204,6 +206,7 @@ def test_config_parse_applies_every_table():
                 "slope_deg": 20.0,
                 "mu_w": 0.6,
                 "c_w": 2.5,
+                "known_state": True,
                 "vehicle": {"mass": 2.0},
                 "stepper": {"pose_update": "euler", "substeps": 400},
             },
@@ -220,6 +223,7 @@ def test_config_parse_applies_every_table():
     )
     assert config.run.seeds == 3 and config.baseline.speed_gain == 5.0
     assert config.scenario.stepper.pose_update == "euler"
+    assert config.scenario.known_state is True and config.to_dict()["scenario"]["known_state"]
     assert config.scenario.stepper.substeps == 400 and config.learner.model_substeps == 100
     assert config.to_dict()["scenario"]["stepper"]["pose_update"] == "euler"
     assert abs(float(config.scenario.terrain.slope) - 0.349066) < 1e-5
