@@ -187,9 +187,11 @@ def learner_online_summary(
     return {
         "step_ms_p50": float(np.median(step_times) * 1e3),
         "step_ms_p99": float(np.percentile(step_times, 99) * 1e3),
-        "online_batch_steps_agreeing": (
-            int(np.argmax(diff > 1e-4)) if np.any(diff > 1e-4) else n + 1
-        ),
+        # an online learner estimates its state from the readings: told the true state
+        # (``Scenario.known_state``), the batch run is not what a rover would compute
+        "online_batch_steps_agreeing": None
+        if scenario.known_state
+        else (int(np.argmax(diff > 1e-4)) if np.any(diff > 1e-4) else n + 1),
         "step_times_s": step_times,
     }
 

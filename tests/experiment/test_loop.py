@@ -135,3 +135,20 @@ def test_jittered_periods_are_what_the_truth_integrates_and_the_clock_adds(one_l
     assert np.abs(np.asarray(nominal - truth[1:])[:, :2]).max() > 1e-4
     # the baseline still laps the track
     assert bool(result.metrics.completed)
+
+
+def test_online_agreement_is_not_claimed_where_the_batch_run_knew_the_state():
+    from types import SimpleNamespace
+
+    from terralearn.experiment.learner_run import learner_online_summary
+
+    n = 5
+    actions = np.zeros((n + 1, 2))
+    trace = SimpleNamespace(
+        active=np.ones(n, bool), measurement=np.zeros((n + 1, 3)), action=actions
+    )
+    timer = lambda key, measurements: (np.full(n + 1, 1e-3), actions.copy())  # noqa: E731
+    for known, agreeing in ((False, n + 1), (True, None)):
+        scenario = Scenario.paper().replace(known_state=known)
+        out = learner_online_summary(None, scenario, SimpleNamespace(trace=trace), 0, timer)
+        assert out["online_batch_steps_agreeing"] == agreeing
