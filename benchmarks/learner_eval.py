@@ -21,6 +21,9 @@ before (the truth keeps the default trapezoid).
 ``--known-friction`` pins the friction model's bounds to the true coefficients (+-0.1%):
 the same learner with identification made perfect, so that what falls short is the control
 side's (policy form, control population, fallback rule), not the identification's.
+
+``--known-state`` tells the learner and the baseline the true state instead of the
+estimator's (``Scenario.known_state``): what is left with sensing made perfect.
 """
 
 from __future__ import annotations
@@ -112,8 +115,9 @@ def evaluate(
     known_friction=False,
     truth_stepper: MoreauStepper | None = None,
     model_stepper: MoreauStepper | None = None,
+    known_state=False,
 ):
-    scenario = scenario_for(terrain)
+    scenario = scenario_for(terrain).replace(known_state=known_state)
     if truth_stepper is not None:
         scenario = scenario.replace(stepper=truth_stepper)
     truth = np.array([terrain["mu_s"], terrain["mu_w"]])
@@ -244,6 +248,12 @@ def main(argv=None):
         help="pin the friction model's bounds to the true coefficients (+-0.1%%): the control"
         " side alone, as if identification were perfect",
     )
+    parser.add_argument(
+        "--known-state",
+        action="store_true",
+        help="tell the learner and the baseline the true state (Scenario.known_state): no"
+        " estimator's error",
+    )
     default = MoreauStepper()
     parser.add_argument(
         "--truth-substeps",
@@ -307,6 +317,7 @@ def main(argv=None):
             args.known_friction,
             truth_stepper,
             model_stepper,
+            args.known_state,
         )
         for name in names
     }
@@ -314,6 +325,8 @@ def main(argv=None):
     mode = "paper mode" if args.paper_mode else "default"
     if args.known_friction:
         mode += ", known friction"
+    if args.known_state:
+        mode += ", known state"
     if truth_stepper != default or model_stepper != default:
         mode += (
             f", truth {truth_stepper.substeps} substeps x {truth_stepper.sweeps} sweeps,"
