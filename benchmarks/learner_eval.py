@@ -24,6 +24,7 @@ side's (policy form, control population, fallback rule), not the identification'
 
 ``--known-state`` tells the learner and the baseline the true state instead of the
 estimator's (``Scenario.known_state``): what is left with sensing made perfect.
+``--desired-speed`` sets ``V_d`` (the paper's 0.2 m/s by default) for both controllers.
 """
 
 from __future__ import annotations
@@ -116,8 +117,11 @@ def evaluate(
     truth_stepper: MoreauStepper | None = None,
     model_stepper: MoreauStepper | None = None,
     known_state=False,
+    desired_speed=None,
 ):
     scenario = scenario_for(terrain).replace(known_state=known_state)
+    if desired_speed is not None:
+        scenario = scenario.replace(desired_speed=desired_speed)
     if truth_stepper is not None:
         scenario = scenario.replace(stepper=truth_stepper)
     truth = np.array([terrain["mu_s"], terrain["mu_w"]])
@@ -254,6 +258,9 @@ def main(argv=None):
         help="tell the learner and the baseline the true state (Scenario.known_state): no"
         " estimator's error",
     )
+    parser.add_argument(
+        "--desired-speed", type=float, default=None, help="V_d [m/s] (default: the paper's 0.2)"
+    )
     default = MoreauStepper()
     parser.add_argument(
         "--truth-substeps",
@@ -285,6 +292,12 @@ def main(argv=None):
         truth_substeps=args.truth_substeps,
         truth_sweeps=args.truth_sweeps,
     )
+    if args.desired_speed is not None and not (
+        math.isfinite(args.desired_speed) and args.desired_speed > 0
+    ):
+        usage_error(
+            "learner_eval", f"argument --desired-speed: must be > 0 m/s, got {args.desired_speed}"
+        )
     if args.model_pose_update not in POSE_UPDATES:
         usage_error(
             "learner_eval",
@@ -318,6 +331,7 @@ def main(argv=None):
             truth_stepper,
             model_stepper,
             args.known_state,
+            args.desired_speed,
         )
         for name in names
     }
@@ -327,6 +341,8 @@ def main(argv=None):
         mode += ", known friction"
     if args.known_state:
         mode += ", known state"
+    if args.desired_speed is not None:
+        mode += f", V_d {args.desired_speed:g} m/s"
     if truth_stepper != default or model_stepper != default:
         mode += (
             f", truth {truth_stepper.substeps} substeps x {truth_stepper.sweeps} sweeps,"

@@ -17,6 +17,8 @@ import pytest
         ("learner_eval", ["--truth-substeps", "0"], "--truth-substeps"),
         ("learner_eval", ["--seeds", "-1"], "--seeds"),
         ("learner_eval", ["--model-pose-update", "rk4"], "--model-pose-update"),
+        ("learner_eval", ["--desired-speed", "0"], "--desired-speed"),
+        ("learner_eval", ["--desired-speed", "nan"], "--desired-speed"),
         ("oracle", ["--terrains", "moon"], "--terrains"),
         ("oracle", ["--horizon", "0"], "--horizon"),
         ("oracle", ["--substeps", "0"], "--substeps"),
