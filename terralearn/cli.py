@@ -91,6 +91,12 @@ def build_parser() -> argparse.ArgumentParser:
         " every period lasts 200 ms); the rover's clock tells each period's duration",
     )
     run.add_argument(
+        "--known-state",
+        action="store_true",
+        help="tell the controller the true state instead of the estimator's (a diagnostic:"
+        " perfect sensing; docs/model.md section 7)",
+    )
+    run.add_argument(
         "--model",
         default="appendix",
         help="--controller ga: the dynamics model it learns: appendix (mu_s, mu_w; Eq. 21, the"
@@ -395,7 +401,8 @@ def _enable_compilation_cache() -> None:
 def _scenario(args, base=None):
     """``base`` (the configuration's scenario; default the paper's) with the terrain of
     ``--slope``, ``--mu-s``, ``--mu-w``, ``--c-s`` and ``--c-w``, and the sensor's
-    ``--dropout`` and the control loop's ``--period-jitter`` (``terralearn run``)."""
+    ``--dropout``, the control loop's ``--period-jitter`` and ``--known-state``
+    (``terralearn run``)."""
     if base is None:
         from .scenario import Scenario
 
@@ -416,6 +423,8 @@ def _scenario(args, base=None):
         changes["noise"] = dataclasses.replace(base.noise, dropout=args.dropout)
     if getattr(args, "period_jitter", None) is not None:
         changes["period_jitter"] = args.period_jitter / 1e3
+    if getattr(args, "known_state", False):
+        changes["known_state"] = True
     return base.replace(**changes)
 
 
@@ -458,6 +467,7 @@ def _run(args) -> dict:
     out["dropout"] = float(scenario.noise.dropout)
     out["lost_readings"] = int(np.sum(np.asarray(trace.active) & ~measured))
     out["period_jitter_ms"] = float(scenario.period_jitter) * 1e3
+    out["known_state"] = scenario.known_state
     if args.trace is not None:
         from .experiment.traces import trace_table, write_parquet
 
@@ -565,6 +575,8 @@ def _terrain_text(out: dict) -> str:
         text += f" dropout={out['dropout']:g} ({out['lost_readings']} readings lost)"
     if out.get("period_jitter_ms"):
         text += f" period jitter={out['period_jitter_ms']:g} ms"
+    if out.get("known_state"):
+        text += " state known (no estimator)"
     return text
 
 

@@ -141,6 +141,22 @@ def test_run_json_keys(tmp_path):
     assert pq.read_table(trace).num_rows == len(table["time"])
 
 
+def test_run_with_the_state_known_says_so_and_its_trace_estimate_is_the_truth(tmp_path):
+    import pyarrow.parquet as pq
+
+    trace = tmp_path / "known.parquet"
+    args = ("--controller", "baseline", "--laps", "1", "--known-state", "--trace", str(trace))
+    proc = _run("run", *args, "--json")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["known_state"] is True and out["completed"]
+    table = pq.read_table(trace).to_pydict()
+    for name in ("x", "y", "vx", "vy", "psi", "omega"):
+        assert table[f"{name}_est"] == table[name]
+    text = _run("run", *args[:-2])
+    assert text.returncode == 0 and "state known" in text.stdout
+
+
 ICY = ("--controller", "ga", "--laps", "1", "--slope", "20", "--mu-s", "3", "--mu-w", "0.6")
 # the tests of the icy drive's command-line run on one worker: its module fixture (a learner
 # run through the command) and the in-process replays of its log are computed once
