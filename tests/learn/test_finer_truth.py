@@ -7,6 +7,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from terralearn import Scenario
 from terralearn.dynamics import MoreauStepper
@@ -14,6 +15,7 @@ from terralearn.experiment import default_steps, simulate
 from terralearn.learn import Learner, LearnerConfig
 
 
+@pytest.mark.slow
 def test_mu_w_and_its_interval_hold_against_a_truth_four_times_finer():
     # the slick terrain of benchmarks/learner_eval.py (15 deg, mu_s = 2, mu_w = 0.4), one lap
     # of three seeds with the truth at 400 substeps and 8 sweeps and the learner's model at its
