@@ -125,7 +125,12 @@ class Scenario(eqx.Module):
             n: changes.pop(n) for n in ("slope", "mu_s", "mu_w", "c_s", "c_w") if n in changes
         }
         terrain = dataclasses.replace(self.terrain, **shortcuts) if shortcuts else self.terrain
-        static = {n: changes.pop(n) for n in ("known_state",) if n in changes}
+        # a static field is no pytree leaf for ``tree_at``: replaced as a dataclass field
+        static = {
+            f.name: changes.pop(f.name)
+            for f in dataclasses.fields(self)
+            if f.metadata.get("static") and f.name in changes
+        }
         out = eqx.tree_at(lambda s: s.terrain, self, terrain)
         for name, value in changes.items():
             out = eqx.tree_at(lambda s, n=name: getattr(s, n), out, value)
