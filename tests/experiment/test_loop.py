@@ -92,6 +92,27 @@ def test_known_state_drive_is_the_truths_alone():
     assert not np.array_equal(np.asarray(noisy[0].trace.action), np.asarray(noisy[1].trace.action))
 
 
+def test_the_baselines_wheel_rate_alternates_on_the_estimate_and_settles_on_the_truth():
+    # Eq. 11 with r_w K_p = 0.7: on the true speed the discrete loop V' = r_w K_p (V_d - V)
+    # settles at V_d r_w K_p / (1 + r_w K_p); fed the estimator's speed it alternates from
+    # period to period instead. That alternation makes the wheels slip, and it is what the
+    # learner identifies mu_w from before it acts (docs/learner.md section 4)
+    controller = baseline_controller()
+    vehicle = Scenario.paper().vehicle
+    r_kp = vehicle.wheel_radius * controller.params.speed_gain
+    settled = 0.2 * r_kp / (1.0 + r_kp) / vehicle.wheel_radius  # [rad/s]
+    for known in (False, True):
+        scenario = Scenario.paper().replace(known_state=known)
+        run = simulate(scenario, controller, jax.random.key(1), jnp.asarray(1.0), 150)
+        rate = np.asarray(run.trace.action)[50:, 1]  # 10-30 s: the climb away from the start
+        change = np.diff(rate)
+        if known:
+            np.testing.assert_allclose(rate, settled, rtol=0.02)
+        else:
+            assert np.all(np.abs(change) > 1.0)
+            assert np.all(np.sign(change[1:]) == -np.sign(change[:-1]))
+
+
 def test_rollout_shape_jit_vmap():
     scenario = Scenario.paper()
     actions = jnp.tile(jnp.array([0.1, 1.0]), (7, 1))
