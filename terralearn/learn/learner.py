@@ -109,6 +109,15 @@ class LearnerConfig(eqx.Module):
         restart the located evidence from the next one. Both rest on the range test
         (without it every step counts as located, and nothing is probed). Static: a learner
         with probing off is compiled without it.
+    excitation : amplitude [rad/s] of a period-two square wave added to the baseline's
+        wheel-rate command while the baseline acts (before the switch, in a fallback, in a
+        probe), an option for a rover whose state estimate is good enough that Eq. 11
+        settles (0: off, the default; static, a learner without it is compiled without it).
+        Fed the estimator's speed, Eq. 11 alternates by itself from period to period, and
+        that alternation makes the wheels slip, which is what the friction is identified
+        from; fed a speed as good as the truth it settles, the wheels roll, and nothing is
+        located before the learned policy acts (``benchmarks/excitation.py``,
+        ``docs/learner.md`` section 4).
     stall_time, stall_speed : the stall fallback, an option (docs/learner.md section 6).
         The forward speed ``V . b1`` is smoothed with time constant ``stall_time`` [s]; when
         the learned policy acts and the smoothed speed falls below ``stall_speed`` times the
@@ -262,6 +271,7 @@ class LearnerConfig(eqx.Module):
     fallback_rule: str = eqx.field(static=True, default="compare")
     min_learning_time: float = 60.0
     stall_time: float = 0.0
+    excitation: float = eqx.field(static=True, default=0.0)
     probe_after: float = eqx.field(static=True, default=0.0)
     probe_time: float = eqx.field(static=True, default=2.0)
     change_steps: int = eqx.field(static=True, default=5)
@@ -632,6 +642,8 @@ class Learner(eqx.Module):
             raise ValueError(f"control_horizon: {config.control_horizon}; must be at least 1")
         if not 0.0 <= float(config.stall_speed) < 1.0:
             raise ValueError(f"stall_speed: {config.stall_speed}; must be in [0, 1)")
+        if not (math.isfinite(float(config.excitation)) and float(config.excitation) >= 0.0):
+            raise ValueError(f"excitation: {config.excitation}; must be finite and >= 0 (0: off)")
         if not float(config.probe_after) >= 0.0:
             raise ValueError(f"probe_after: {config.probe_after}; must be >= 0 (0: off)")
         if not float(config.probe_time) > 0.0:
@@ -1668,6 +1680,9 @@ class Learner(eqx.Module):
         active = jnp.where(state.learned_active, ~fallback, ready & ~fallback)
         learned_action = self.policy.action(acting_gains, obs_learner)
         baseline_action = baseline_policy(self.baseline, observation)
+        if c.excitation > 0:  # static: off, nothing of it is compiled
+            sign = 1.0 - 2.0 * (state.steps % 2).astype(baseline_action.dtype)
+            baseline_action = baseline_action.at[1].add(c.excitation * sign)
         action = jnp.where(
             active & jnp.all(jnp.isfinite(learned_action)), learned_action, baseline_action
         )
