@@ -307,10 +307,17 @@ def main(argv=None):
     truth_stepper = MoreauStepper(substeps=args.truth_substeps, sweeps=args.truth_sweeps)
     model_stepper = MoreauStepper(pose_update=args.model_pose_update)
     config = LearnerConfig.paper() if args.paper_mode else LearnerConfig()
-    overrides = {
-        k: jnp.asarray(v, float) if isinstance(v, list) else v
-        for k, v in json.loads(args.set).items()
-    }
+    try:
+        told = json.loads(args.set)
+    except json.JSONDecodeError as err:
+        usage_error("learner_eval", f"argument --set: not JSON ({err.msg})")
+    if not isinstance(told, dict):
+        usage_error("learner_eval", "argument --set: a JSON object of LearnerConfig fields")
+    fields = {f.name for f in dataclasses.fields(LearnerConfig)}
+    for k in told:
+        if k not in fields:
+            usage_error("learner_eval", f"argument --set: {k!r} is not a LearnerConfig field")
+    overrides = {k: jnp.asarray(v, float) if isinstance(v, list) else v for k, v in told.items()}
     policy = None
     if args.policy != "paper":
         policy = POLICIES[args.policy]()
@@ -318,6 +325,10 @@ def main(argv=None):
         penalised = {("phi", "dV"): 1e-7, ("omega_w", "delta"): 1e-7}
         overrides.setdefault("gain_weights", gain_weights_for(policy, penalised))
     config = dataclasses.replace(config, **overrides)
+    try:  # the settings' own checks, before anything compiles
+        Learner.for_scenario(Scenario.paper(), config, policy=policy)
+    except (TypeError, ValueError) as err:
+        usage_error("learner_eval", f"argument --set: {err}")
     table = {
         name: evaluate(
             name,
@@ -343,6 +354,8 @@ def main(argv=None):
         mode += ", known state"
     if args.desired_speed is not None:
         mode += f", V_d {args.desired_speed:g} m/s"
+    if told:
+        mode += f", set {json.dumps(told)}"
     if truth_stepper != default or model_stepper != default:
         mode += (
             f", truth {truth_stepper.substeps} substeps x {truth_stepper.sweeps} sweeps,"
