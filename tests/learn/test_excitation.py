@@ -14,32 +14,23 @@ from terralearn.learn import Learner, LearnerConfig
 pytestmark = pytest.mark.xdist_group("excitation")
 
 
-def _drive(config, steps):
-    scenario = Scenario.paper().replace(known_state=True)
-    learner = Learner.for_scenario(scenario, config)
-    result = simulate(scenario, learner, jax.random.key(1), jnp.asarray(1.0), steps)
-    return scenario, learner, result.trace
-
-
-def _eq11(scenario, learner, estimates):
-    sc = scenario
-    obs = jax.vmap(
-        lambda s: observe(
-            sc.track, s, sc.desired_speed, sc.look_ahead, sc.terrain.slope, sc.vehicle.cg_to_rear
-        )
-    )(estimates)
-    return np.asarray(jax.vmap(baseline_policy, (None, 0))(learner.baseline, obs))[:, 1]
-
-
 def test_excitation_lets_the_true_state_drive_identify_mu_w_before_the_switch():
     # told the true state, the baseline's Eq. 11 settles and the wheels roll: the friction
     # shows in no one-step prediction (benchmarks/excitation.py: mu_w located on 4% of the
     # steps, identifiable at 60 s on no seed). The square wave makes them slip again.
     amplitude = 0.5  # reproduces the alternation the estimator causes (-0.8 to 2.5 rad/s)
     steps = 300  # 60 s: the baseline acts throughout (min_learning_time)
-    scenario, learner, trace = _drive(LearnerConfig(excitation=amplitude), steps)
+    sc = Scenario.paper().replace(known_state=True)
+    learner = Learner.for_scenario(sc, LearnerConfig(excitation=amplitude))
+    trace = simulate(sc, learner, jax.random.key(1), jnp.asarray(1.0), steps).trace
     assert not np.any(np.asarray(trace.acted)[:steps] == 1)
-    eq11 = _eq11(scenario, learner, trace.estimate[:steps])
+    # the command is Eq. 11's on the state the controller was told, plus +-A by period
+    obs = jax.vmap(
+        lambda s: observe(
+            sc.track, s, sc.desired_speed, sc.look_ahead, sc.terrain.slope, sc.vehicle.cg_to_rear
+        )
+    )(trace.estimate[:steps])
+    eq11 = np.asarray(jax.vmap(baseline_policy, (None, 0))(learner.baseline, obs))[:, 1]
     sign = 1.0 - 2.0 * (np.arange(steps) % 2)
     np.testing.assert_allclose(
         np.asarray(trace.action)[:steps, 1], eq11 + amplitude * sign, rtol=1e-5, atol=1e-5
