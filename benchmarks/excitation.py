@@ -25,10 +25,10 @@ sideways, ``mu_s``) from (``docs/learner.md`` section 4).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -49,13 +49,13 @@ def measure(name: str, seeds: int, noise_scale: float | None, excitation: float 
     known = noise_scale is None
     scenario = scenario_for(TERRAINS[name]).replace(known_state=known)
     scale = 1.0 if known else noise_scale
-    scenario = eqx.tree_at(
-        lambda s: (s.noise.position_std, s.noise.heading_std),
-        scenario,
-        (
-            jnp.float32(scenario.noise.position_std * scale),
-            jnp.float32(scenario.noise.heading_std * scale),
-        ),
+    noise = scenario.noise
+    scenario = scenario.replace(
+        noise=dataclasses.replace(
+            noise,
+            position_std=jnp.float32(noise.position_std * scale),
+            heading_std=jnp.float32(noise.heading_std * scale),
+        )
     )
     learner = Learner.for_scenario(scenario, LearnerConfig(excitation=excitation))
     keys = jax.random.split(jax.random.key(0), seeds)
