@@ -262,7 +262,6 @@ def test_run_ga_saves_its_state_and_a_rover_starts_from_it(icy_day_one, shared_p
         assert saved["value"] == pytest.approx(out[f"{name}_hat"], rel=1e-3)
         assert saved["ci95"] == pytest.approx(out[f"{name}_ci"], rel=1e-3)
         assert saved["identifiable"] == out[f"{name}_identifiable"]
-    assert np.ravel(header["gains"]["K"]) == pytest.approx(np.ravel(out["K"]), rel=1e-3)
     assert header["metadata"]["seed"] == 0 and header["metadata"]["mu_w"] == 0.6
     # the next day, as a rover: its OnlineLearner starts from the command's file (its step
     # is the icy drive's program: the knowledge enters through init alone), on day one's
@@ -277,7 +276,14 @@ def test_run_ga_saves_its_state_and_a_rover_starts_from_it(icy_day_one, shared_p
 
     icy = Scenario.paper().replace(slope=np.radians(20.0), mu_s=3.0, mu_w=0.6).traced_terrain()
     learner = Learner.for_scenario(icy, LearnerConfig().traced())
-    rover = OnlineLearner(learner=learner, scenario=icy).warm_started(day_one)
+    online = OnlineLearner(learner=learner, scenario=icy)
+    # the file's gain matrix is its state's, the gains acting after that final step: the
+    # report's K is the last counted step's, one GA generation earlier (it may have moved)
+    saved_state, _ = online.restore(day_one)
+    gains = np.ravel(learner.policy.gains(saved_state[1].acting_gains))
+    assert np.ravel(header["gains"]["K"]) == pytest.approx(gains, rel=1e-6)
+    assert len(out["K"]) == 2 and len(out["K"][0]) == 3
+    rover = online.warm_started(day_one)
     trace = pq.read_table(day_one_trace).to_pydict()
     z = np.stack([trace[name] for name in ("x_meas", "y_meas", "psi_meas")], axis=1)
     state = jax.jit(lambda key, z0: rover.init(key, z0))(jax.random.key(1), z[0])
