@@ -285,6 +285,23 @@ def _validate_ranges(args) -> None:
             raise UsageError(f"argument {flag}: {rule}, got {bad[0]}")
 
 
+def _validate_seed(seed: int) -> None:
+    # as `terralearn sweep --first-seed` and the reproduction's seeds 0, 1, ...
+    if seed < 0:
+        raise UsageError(f"argument --seed: must be >= 0, got {seed}")
+
+
+def _check_laps(laps: int, scenario, name: str = "argument --laps") -> None:
+    """Refuse more laps than a run's int32 step count holds on ``scenario``'s track."""
+    from .experiment.run import max_laps
+
+    most = max_laps(scenario)
+    if laps > most:
+        raise UsageError(
+            f"{name}: at most {most} laps of this track (a run's step count is int32), got {laps}"
+        )
+
+
 def _validate_run(args) -> None:
     if args.controller not in CONTROLLERS:
         raise UsageError(
@@ -293,6 +310,7 @@ def _validate_run(args) -> None:
         )
     if args.laps < 1:
         raise UsageError(f"argument --laps: must be >= 1, got {args.laps}")
+    _validate_seed(args.seed)
     _validate_ranges(args)
     _validate_model(args)
     if args.known_friction and args.controller != "ga":
@@ -368,9 +386,20 @@ def _knowledge(args, scenario, learner_config, model):
 
 
 def _check_writable(flag: str, path: str) -> None:
+    """Before any work: the file's folder takes the temporary file its atomic write starts
+    with (``os.access`` alone says yes to root everywhere, ``/proc`` included)."""
+    import tempfile
+
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
         raise UsageError(f"argument {flag}: cannot write to {folder!r}")
+    try:
+        handle, probe = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(path)}.probe-")
+        os.close(handle)
+        os.unlink(probe)
+    except OSError as error:
+        reason = error.strerror
+        raise UsageError(f"argument {flag}: cannot write to {folder!r} ({reason})") from None
 
 
 def _check_new_file(flag: str, path: str, force: bool) -> None:
@@ -447,6 +476,7 @@ def _learner_config(args, config):
 def _run(args) -> dict:
     config = _load_config(args.config)
     scenario = _scenario(args, config.scenario)
+    _check_laps(args.laps, scenario)
     terrain_keys = _terrain_keys(scenario)  # the values as given, not their float32 roundings
     _enable_compilation_cache()
     from .experiment import run_baseline
@@ -711,6 +741,7 @@ def _sweep(args) -> int:
 
     cores = use_cpu_cores(args.cores)  # before anything starts JAX's CPU backend
     config = _load_config(args.config)
+    _check_laps(args.laps, config.scenario)
     learner = _learner_config(args, config)
     settings = None
     if args.vary:
@@ -867,6 +898,7 @@ def _reproduce(args, argv) -> int:
     if args.laps is not None:
         run = dataclasses.replace(run, laps=args.laps)
     config = dataclasses.replace(config, run=run)
+    _check_laps(run.laps, config.scenario, "argument --laps" if args.laps else "config: run.laps")
     _enable_compilation_cache()
     from tqdm import tqdm
 
@@ -945,6 +977,7 @@ def _identify(args) -> int:
     (:func:`terralearn.experiment.identify.identify_log`)."""
     if not os.path.isfile(args.log):
         raise UsageError(f"argument log: no such file {args.log!r}")
+    _validate_seed(args.seed)
     if args.slope is not None and not 0.0 <= args.slope < 60.0:
         raise UsageError(f"argument --slope: must be in [0, 60) degrees, got {args.slope}")
     if args.model not in MODELS:

@@ -20,6 +20,10 @@ def _run(*args):
     [
         (["--controller", "magic"], "--controller"),
         (["--laps", "0"], "--laps"),
+        (["--laps", "100000000000"], "--laps"),  # more periods than an int32 step count
+        (["--seed", "-1"], "--seed"),
+        # /proc takes no new file even from root: refused before the run, not after it
+        (["--trace", "/proc/run.parquet"], "--trace"),
         (["--laps", "two"], "--laps"),
         (["--slope", "60"], "--slope"),
         (["--slope", "-1"], "--slope"),
@@ -402,6 +406,8 @@ def test_nn_trains_saves_and_reloads_the_same_network(tmp_path):
         (["--mu-w", "inf"], "--mu-w"),
         (["--out", "results.csv"], "--out"),
         (["--out", "/nonexistent/dir/r.parquet"], "--out"),
+        (["--out", "/proc/r.parquet"], "--out"),
+        (["--laps", "3000000"], "--laps"),
         (["--out", "pyproject.toml.parquet", "--seeds", "x"], "--seeds"),
         (["--vary", "conflict_ratio"], "--vary"),
         (["--vary", "conflict_ratio=0.1,x"], "--vary"),
@@ -634,6 +640,7 @@ def _times(row, shift, rows=20, dt=0.2):
         (lambda d: _log(d / "g.parquet"), ("--learner", "fast"), "--learner"),
         (lambda d: _log(d / "h.parquet"), ("--save-state", "pyproject.toml"), "--save-state"),
         (lambda d: _log(d / "i.parquet"), ("--trace", "estimates.csv"), "--trace"),
+        (lambda d: _log(d / "k.parquet"), ("--seed", "-1"), "--seed"),
         (lambda d: _log(d / "j.parquet", time=_times(5, 0.1)), (), "row 5: time 1.1 s is 0.50"),
         (lambda d: _log(d / "m.parquet", time=_times(3, np.nan)), (), "row 3: time is not"),
     ],

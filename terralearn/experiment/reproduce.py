@@ -80,6 +80,12 @@ def check_output(out: str | Path, force: bool) -> Path:
         parent = parent.parent
     if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
         raise OutputError(f"argument --out: cannot write to {str(parent)!r}")
+    try:  # what the run will do there first (os.access says yes to root everywhere)
+        os.rmdir(tempfile.mkdtemp(dir=parent, prefix=f"{out.name}.probe-"))
+    except OSError as error:
+        raise OutputError(
+            f"argument --out: cannot write to {str(parent)!r} ({error.strerror})"
+        ) from None
     return out
 
 

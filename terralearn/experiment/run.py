@@ -27,12 +27,35 @@ class RunResult(eqx.Module):
     estimator_state: object = None
 
 
+# a run's step count and index are int32 in the compiled loop
+MAX_STEPS = 2**31 - 1
+
+
+def _budget(scenario: Scenario, laps: int, time_factor: float) -> int:
+    nominal = laps * float(scenario.track.length) / float(scenario.desired_speed)
+    return int(math.ceil(time_factor * nominal / float(scenario.dt)))
+
+
 def default_steps(scenario: Scenario, laps: int, time_factor: float = 4.0) -> int:
     """Step budget for ``laps`` laps: ``time_factor`` times the time the laps take at the
-    desired speed (the run stops counting once the laps are done)."""
-    lap_length = float(scenario.track.length)
-    nominal = laps * lap_length / float(scenario.desired_speed)
-    return int(math.ceil(time_factor * nominal / float(scenario.dt)))
+    desired speed (the run stops counting once the laps are done). ``ValueError`` where it
+    exceeds :data:`MAX_STEPS` (:func:`max_laps`)."""
+    steps = _budget(scenario, laps, time_factor)
+    if steps > MAX_STEPS:
+        raise ValueError(
+            f"laps: {laps} laps need {steps} control periods, more than a run's int32 step "
+            f"count holds (at most {max_laps(scenario, time_factor)} laps of this track)"
+        )
+    return steps
+
+
+def max_laps(scenario: Scenario, time_factor: float = 4.0) -> int:
+    """The most laps whose :func:`default_steps` budget fits :data:`MAX_STEPS`."""
+    per_lap = time_factor * float(scenario.track.length) / float(scenario.desired_speed)
+    laps = int(MAX_STEPS * float(scenario.dt) / per_lap) + 2  # then down past the rounding
+    while laps > 1 and _budget(scenario, laps, time_factor) > MAX_STEPS:
+        laps -= 1
+    return laps
 
 
 @eqx.filter_jit

@@ -173,3 +173,17 @@ def test_online_agreement_is_not_claimed_where_the_batch_run_knew_the_state():
         scenario = Scenario.paper().replace(known_state=known)
         out = learner_online_summary(None, scenario, SimpleNamespace(trace=trace), 0, timer)
         assert out["online_batch_steps_agreeing"] == agreeing
+
+
+def test_the_step_budget_refuses_more_laps_than_an_int32_count_holds():
+    from terralearn.experiment.run import MAX_STEPS, default_steps, max_laps
+
+    scenario = Scenario.paper()
+    most = max_laps(scenario)
+    # four times the laps' time at V_d, in control periods: ten laps of the 4 m x 2 m
+    # ellipse at 0.2 m/s and 0.2 s
+    lap = float(scenario.track.length) / float(scenario.desired_speed)
+    assert default_steps(scenario, 10) == int(np.ceil(4 * 10 * lap / float(scenario.dt)))
+    assert default_steps(scenario, most) <= MAX_STEPS
+    with pytest.raises(ValueError, match=f"at most {most} laps"):
+        default_steps(scenario, most + 1)

@@ -161,6 +161,8 @@ CONFIG_ERRORS = [
     ("[learner]\nmodel_substeps = -1\n", "learner.model_substeps"),
     ("[network]\nepisodes = 0\n", "network.episodes"),
     ("[tables]\nx = 1\n", "tables"),
+    # more laps than a run's int32 step count holds (2,216,596 of the paper's track)
+    ("[run]\nlaps = 3000000\n", "run.laps"),
     ("[run\n", "invalid TOML"),
 ]
 
@@ -270,6 +272,12 @@ def test_unwritable_output_is_refused(tmp_path):
     not_a_folder.write_text("x")
     proc = _cli("reproduce", "--out", str(not_a_folder / "run"))
     assert proc.returncode == 2 and "--out" in proc.stderr and "cannot write" in proc.stderr
+    # a folder that takes no new directory even from root (refused before any work, not by
+    # a traceback once the runs are done)
+    if os.path.isdir("/proc"):
+        code, stdout, stderr = _main("reproduce", "--out", "/proc/run")
+        assert code == 2 and stdout == "" and len(stderr.strip().splitlines()) == 1
+        assert stderr.startswith("terralearn reproduce: error: argument --out: cannot write")
     locked = tmp_path / "locked"
     locked.mkdir()
     locked.chmod(0o500)
