@@ -573,6 +573,27 @@ def _shift(buffer, value):
     return jnp.concatenate([buffer[1:], value[None]], axis=0)
 
 
+def _check_shape(name: str, value, shape: tuple, what: str) -> None:
+    """``ValueError`` naming ``name`` where ``value`` is not of ``shape``."""
+    if isinstance(value, (list, tuple)):  # numbers or tracers: a pytree under jit
+        got = (len(value), *np.shape(value[0])) if len(value) else (0,)
+    else:
+        got = np.shape(value)
+    if got != shape:
+        raise ValueError(f"{name}: must be {what} of shape {shape}, got shape {got}")
+
+
+def _seconds(name: str, value) -> np.float32:
+    """A finite time [s] as float32; ``ValueError`` naming ``name`` otherwise."""
+    try:
+        seconds = np.float32(value)
+    except (TypeError, ValueError):
+        seconds = np.float32(np.nan)
+    if seconds.shape != () or not np.isfinite(seconds):
+        raise ValueError(f"{name}: must be a finite number of seconds, got {value!r}")
+    return seconds
+
+
 def _period_or(period, dt):
     """A told period's duration [s], or ``dt`` where it is not a positive finite number."""
     period = jnp.asarray(period, float)
@@ -1845,7 +1866,9 @@ class OnlineLearner(eqx.Module):
         NumPy type, and a call that does not tell ``applied`` runs the program of one that
         does (with a NaN action, which the learner reads as not told: the same numbers), so
         a rover whose first override comes mid-drive does not stop to compile the step
-        again. ``period`` shapes the program: tell it at every call or at none."""
+        again. ``period`` shapes the program: tell it at every call or at none.
+        ``ValueError`` naming the argument for a time that is not a finite number, and
+        (as :meth:`step`) for a measurement or ``applied`` of the wrong shape."""
         dynamic, static = eqx.partition(self, eqx.is_array)
         untold = np.full(2, np.nan, np.float32) if takes(self.learner, "applied") else None
 
@@ -1855,8 +1878,10 @@ class OnlineLearner(eqx.Module):
 
         def step(state, measurement, time, applied=None, period=None):
             applied = untold if applied is None else np.asarray(applied, np.float32)
-            period = None if period is None else np.float32(period)
-            return compiled(state, measurement, np.float32(time), applied, period)
+            period = None if period is None else np.float32(period)  # NaN: scenario.dt
+            if isinstance(measurement, (list, tuple)):  # one array, not a pytree of numbers
+                measurement = np.asarray(measurement, np.float32)
+            return compiled(state, measurement, _seconds("time", time), applied, period)
 
         step.compiled = compiled  # the jitted function (its cache: one program per signature)
         return step
@@ -1884,6 +1909,7 @@ class OnlineLearner(eqx.Module):
         return eqx.tree_at(lambda online: online.learner, self, learner)
 
     def init(self, key: Key, measurement):
+        _check_shape("measurement", measurement, (3,), "a pose [x, y, psi]")
         key_controller, _ = jax.random.split(key)
         est = sensing.init(self.scenario.estimator, measurement)
         obs = self._observe(est.mean)
@@ -1911,7 +1937,13 @@ class OnlineLearner(eqx.Module):
         may differ from the action returned at the previous step (:meth:`Learner.step`);
         ``period``: that period's duration [s] by the rover's clock, where its loop does not
         keep ``scenario.dt`` exactly (the estimator predicts over it and the learner's model
-        integrates over it; ``None``: ``scenario.dt``)."""
+        integrates over it; ``None``: ``scenario.dt``). ``ValueError`` naming the argument
+        where ``measurement`` is not of shape ``(3,)`` or ``applied`` not of ``(2,)``."""
+        # shapes are static: checked once, as the step is traced (a pose of two or four
+        # numbers would otherwise run, read with JAX's clamped indexing)
+        _check_shape("measurement", measurement, (3,), "a pose [x, y, psi]")
+        if applied is not None:
+            _check_shape("applied", applied, (2,), "an action [steer, wheel_rate]")
         est, learner_state = state
         dt = self.scenario.dt
         if period is not None:

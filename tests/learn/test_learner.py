@@ -184,6 +184,26 @@ def test_online_state_keeps_its_types_so_the_step_compiles_once(icy_run, shared_
     assert kinds(state) == kinds(after)
 
 
+def test_the_rovers_calls_refuse_a_pose_or_time_they_cannot_use(icy_run):
+    # a pose of two or four numbers would otherwise run, read with JAX's clamped indexing,
+    # and a time of None would run as NaN: each is one ValueError naming the argument
+    scenario, learner, _ = icy_run
+    online = OnlineLearner(learner=learner, scenario=scenario)
+    for bad in (np.zeros(2), np.zeros((3, 1)), [0.0, 0.0]):
+        with pytest.raises(ValueError, match=r"^measurement: must be a pose .* got shape"):
+            online.init(jax.random.key(0), bad)
+    state = online.init(jax.random.key(0), np.zeros(3, np.float32))
+    step = online.compiled_step()
+    for bad in (np.zeros(4), [1.0, 2.0]):
+        with pytest.raises(ValueError, match=r"^measurement: must be a pose"):
+            step(state, bad, 0.2)
+    with pytest.raises(ValueError, match=r"^applied: must be an action"):
+        step(state, np.zeros(3), 0.2, applied=np.zeros(3))
+    for bad in (None, "soon", float("nan"), np.inf, [0.2, 0.4]):
+        with pytest.raises(ValueError, match=r"^time: must be a finite number of seconds"):
+            step(state, np.zeros(3), bad)
+
+
 @ONLINE
 def test_a_restored_state_resumes_the_run_bit_for_bit(icy_run, shared_program, tmp_path):
     # a rover restarted mid-drive: the state saved after 25 periods, read back by another
