@@ -34,6 +34,22 @@ def atomic_write(path: str | Path, data: bytes) -> None:
         raise
 
 
+def unwritable(folder: str | Path) -> str | None:
+    """Why ``folder`` takes no new file, or ``None`` where it does: tried with a temporary
+    file, created and removed, as a write will begin (the permission bits alone say yes to
+    root everywhere, ``/proc`` included)."""
+    folder = Path(folder)
+    if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
+        return "not a writable folder"
+    try:
+        handle, probe = tempfile.mkstemp(dir=folder, prefix=".terralearn-probe-")
+        os.close(handle)
+        os.unlink(probe)
+    except OSError as error:
+        return error.strerror or type(error).__name__
+    return None
+
+
 def checked_header(path, header, file_format: str, version, what: str) -> dict:
     """``header`` (a saved file's decoded JSON header) if it names ``file_format`` at
     ``version`` (an int, or a tuple of the versions read); otherwise ``ValueError`` naming

@@ -386,20 +386,13 @@ def _knowledge(args, scenario, learner_config, model):
 
 
 def _check_writable(flag: str, path: str) -> None:
-    """Before any work: the file's folder takes the temporary file its atomic write starts
-    with (``os.access`` alone says yes to root everywhere, ``/proc`` included)."""
-    import tempfile
+    """Before any work: the file's folder takes a new file (``_io.unwritable``)."""
+    from ._io import unwritable
 
     folder = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
-        raise UsageError(f"argument {flag}: cannot write to {folder!r}")
-    try:
-        handle, probe = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(path)}.probe-")
-        os.close(handle)
-        os.unlink(probe)
-    except OSError as error:
-        reason = error.strerror
-        raise UsageError(f"argument {flag}: cannot write to {folder!r} ({reason})") from None
+    reason = unwritable(folder)
+    if reason is not None:
+        raise UsageError(f"argument {flag}: cannot write to {folder!r} ({reason})")
 
 
 def _check_new_file(flag: str, path: str, force: bool) -> None:

@@ -32,7 +32,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .._io import atomic_write
+from .._io import atomic_write, unwritable
 from ..learn import Learner
 from .batch import sweep
 from .config import ExperimentConfig
@@ -78,14 +78,9 @@ def check_output(out: str | Path, force: bool) -> Path:
     parent = out.absolute().parent
     while not parent.exists():
         parent = parent.parent
-    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
-        raise OutputError(f"argument --out: cannot write to {str(parent)!r}")
-    try:  # what the run will do there first (os.access says yes to root everywhere)
-        os.rmdir(tempfile.mkdtemp(dir=parent, prefix=f"{out.name}.probe-"))
-    except OSError as error:
-        raise OutputError(
-            f"argument --out: cannot write to {str(parent)!r} ({error.strerror})"
-        ) from None
+    reason = unwritable(parent)
+    if reason is not None:
+        raise OutputError(f"argument --out: cannot write to {str(parent)!r} ({reason})")
     return out
 
 
