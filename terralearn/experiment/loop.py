@@ -36,6 +36,10 @@ from ..control import Observation, observe, takes
 from ..scenario import Scenario
 from ..tracks import nearest, progress_increment
 
+#: control periods per block of the closed loop: each block's records are written into the
+#: trace at once; under vmap each period of a block passes over the block's buffers
+BLOCK = 32
+
 
 class PolicyInfo(eqx.Module):
     acted: Array
@@ -232,23 +236,38 @@ def closed_loop(
         )
         return new_carry, record
 
-    # Record the first step at which the lap target is reached, then stop: a while loop
-    # writing into preallocated buffers (under vmap it runs until every rover is done).
+    # Record the first step at which the lap target is reached, then stop. Under vmap a
+    # ``while_loop`` runs until every rover is done, and JAX's batching of one whose
+    # condition differs between rovers selects between the new and the old value of its
+    # whole carry at each iteration: with the trace's buffers in that carry, each period
+    # cost a pass over every rover's whole trace (a ten-lap batch at 9,689 periods of
+    # budget ran at half the rate of one at 2,700, docs/learner.md section 12). So the
+    # periods run in blocks of ``BLOCK``: a scan over the blocks, whose outputs are the
+    # trace, and in each block a while loop that carries that block's buffers only. Once
+    # every rover is done, the remaining blocks run no period.
     # ``body`` is jitted so that the shape evaluation's trace is reused by the loop below.
     body = jax.jit(body)
     template = jax.eval_shape(body, carry0, (jnp.zeros(()), noise_keys[0]))[1]
-    buffers = jax.tree.map(lambda x: jnp.zeros((steps,) + x.shape, x.dtype), template)
+    blocks = -(-steps // BLOCK)
+    block_buffers = jax.tree.map(lambda x: jnp.zeros((BLOCK,) + x.shape, x.dtype), template)
 
     def cond(loop):
-        index, _, _, done = loop
-        return (index < steps) & ~done
+        j, index, _, _, done = loop
+        return (j < BLOCK) & (index < steps) & ~done
 
     def loop_body(loop):
-        index, carry, buffers, _ = loop
+        j, index, carry, buffers, _ = loop
         carry, record = body(carry, (index.astype(float), noise_keys[index]))
-        buffers = jax.tree.map(lambda b, r: b.at[index].set(r), buffers, record)
-        return index + 1, carry, buffers, ~record.active
+        buffers = jax.tree.map(lambda b, r: b.at[j].set(r), buffers, record)
+        return j + 1, index + 1, carry, buffers, ~record.active
 
-    loop0 = (jnp.zeros((), jnp.int32), carry0, buffers, jnp.zeros((), bool))
-    _, final, trace, _ = jax.lax.while_loop(cond, loop_body, loop0)
+    def block(outer, start):
+        carry, done = outer
+        loop0 = (jnp.zeros((), jnp.int32), start, carry, block_buffers, done)
+        _, _, carry, buffers, done = jax.lax.while_loop(cond, loop_body, loop0)
+        return (carry, done), buffers
+
+    starts = BLOCK * jnp.arange(blocks, dtype=jnp.int32)
+    (final, _), trace = jax.lax.scan(block, (carry0, jnp.zeros((), bool)), starts)
+    trace = jax.tree.map(lambda b: b.reshape((blocks * BLOCK,) + b.shape[2:])[:steps], trace)
     return trace, final.controller, final.estimator

@@ -187,3 +187,79 @@ def test_the_step_budget_refuses_more_laps_than_an_int32_count_holds():
     assert default_steps(scenario, most) <= MAX_STEPS
     with pytest.raises(ValueError, match=f"at most {most} laps"):
         default_steps(scenario, most + 1)
+
+
+def test_a_batch_stops_each_run_at_its_own_lap_target_across_blocks():
+    # runs of one vmapped batch reach their lap targets in different blocks of the loop
+    # (terralearn.experiment.loop.BLOCK periods each), one of them not at all within a
+    # budget that is no multiple of the block: each run's trace is its single run's, it
+    # stops one step after its target (that step recorded, inactive), the rest stays zero,
+    # and its final estimator state is the one after that step
+    from terralearn.experiment.loop import BLOCK, closed_loop
+
+    scenario = Scenario.paper()
+    controller = baseline_controller()
+    steps = 3 * BLOCK + 7
+    laps = jnp.array([0.025, 0.07, 0.3])  # about 21, 60 and (beyond the budget) 258 periods
+    keys = jax.random.split(jax.random.key(4), 3)
+
+    def run(key, lap):
+        trace, _, estimator = closed_loop(scenario, controller, key, lap, steps)
+        return trace, estimator
+
+    batch, estimators = jax.jit(jax.vmap(run))(keys, laps)
+    stops = []
+    for i in range(3):
+        single, estimator = jax.jit(run)(keys[i], laps[i])
+        for name in ("truth", "action", "estimate", "distance", "active"):
+            np.testing.assert_allclose(
+                np.asarray(getattr(batch, name)[i], float),
+                np.asarray(getattr(single, name), float),
+                atol=1e-3,  # vmapped and single kernels round apart; the loop amplifies it
+            )
+        active = np.asarray(single.active)
+        n = int(active.sum())
+        assert np.all(active[:n])  # active up to the target, then never again
+        if n < steps:
+            stops.append(n)
+            assert float(single.time[n]) == pytest.approx(n * 0.2)  # the stop step recorded
+            assert not np.any(np.asarray(single.truth[n + 1 :]))  # and nothing after it
+            # the final estimate is the stop step's
+            np.testing.assert_allclose(
+                np.asarray(estimator.mean), np.asarray(single.estimate[n]), atol=1e-6
+            )
+        np.testing.assert_allclose(
+            np.asarray(estimators.mean[i]), np.asarray(estimator.mean), atol=1e-3
+        )
+    assert len(stops) == 2 and stops[0] < BLOCK < stops[1] < steps  # in different blocks
+
+
+def test_the_batched_loop_carries_no_trace_length_buffer():
+    # under vmap a while loop whose condition differs between rovers selects its whole carry
+    # at every iteration; the trace (``steps`` long) must not be in any while loop's carry,
+    # only a block of it (docs/learner.md section 12: that pass over every rover's whole trace
+    # per period halved a ten-lap batch's rate)
+    from terralearn.experiment.loop import BLOCK, closed_loop
+
+    scenario = Scenario.paper()
+    steps = 20 * BLOCK + 1
+
+    def run(key):
+        return closed_loop(scenario, baseline_controller(), key, jnp.asarray(1.0), steps)[0]
+
+    jaxpr = jax.make_jaxpr(jax.vmap(run))(jax.random.split(jax.random.key(0), 4))
+    loops = []
+
+    def walk(jaxpr):
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name == "while":
+                consts = eqn.params["cond_nconsts"] + eqn.params["body_nconsts"]
+                loops.append([v.aval.shape for v in eqn.invars[consts:]])  # the carry
+            for sub in jax.core.jaxprs_in_params(eqn.params):
+                walk(sub)
+
+    walk(jaxpr.jaxpr)
+    assert loops  # the loop is there, and so is a block buffer in one of them
+    assert any(any(BLOCK in shape[:2] for shape in shapes) for shapes in loops)
+    for shapes in loops:
+        assert not any(steps in shape or 21 * BLOCK in shape for shape in shapes)
