@@ -1,4 +1,5 @@
 import jax
+import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -255,7 +256,7 @@ def test_the_batched_loop_carries_no_trace_length_buffer():
             if eqn.primitive.name == "while":
                 consts = eqn.params["cond_nconsts"] + eqn.params["body_nconsts"]
                 loops.append([v.aval.shape for v in eqn.invars[consts:]])  # the carry
-            for sub in jax.core.jaxprs_in_params(eqn.params):
+            for sub in jax.extend.core.jaxprs_in_params(eqn.params):
                 walk(sub)
 
     walk(jaxpr.jaxpr)
