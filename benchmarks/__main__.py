@@ -80,30 +80,40 @@ def _plots(latency, throughput, out_dir: Path) -> list[str]:
     figure.savefig(out_dir / "latency_vs_population.png", dpi=110, bbox_inches="tight")
     names.append("latency_vs_population.png")
     figure, ax = plt.subplots(figsize=(6, 3.5))
-    # one line per learner configuration through all its rows (a row's label is the
-    # configuration, then how the batch ran); squares: the rows through ``sweep``
+    # one line per learner configuration through its per-period rows (a row's label is the
+    # configuration, then how the batch ran); squares: the rows through ``sweep``, stars:
+    # complete ten-lap experiments (their periods actually driven per second)
     for config in dict.fromkeys(r["config"].split(",")[0] for r in throughput):
         rows = sorted(
             (r for r in throughput if r["config"].split(",")[0] == config),
             key=lambda r: r["batch"],
         )
+        per_period = [r for r in rows if not r.get("complete")]
         (line,) = ax.plot(
-            [r["batch"] for r in rows],
-            [r["experiments_per_s"] for r in rows],
+            [r["batch"] for r in per_period],
+            [r["rover_steps_per_s"] for r in per_period],
             "-",
             label=f"learner, {config} configuration",
         )
         for r in rows:
-            marker = "s" if "sweep" in r["config"] else "o"
-            ax.plot(r["batch"], r["experiments_per_s"], marker, color=line.get_color())
-    ax.plot([], [], "ks", label="through sweep (both cores, chunks)")
-    ax.axhline(20.0, color="k", ls=":", label="target (issue 6)")
-    ax.legend(fontsize=8, loc="lower right")
+            marker = "*" if r.get("complete") else "s" if "sweep" in r["config"] else "o"
+            ax.plot(r["batch"], r["rover_steps_per_s"], marker, color=line.get_color(), ms=8)
+    ax.plot([], [], "ks", label="through sweep, 10 periods (both cores, chunks)")
+    ax.plot([], [], "k*", label="complete ten-lap experiments (sweep)")
+    target = next((r for r in throughput if r.get("complete") and "paper" in r["config"]), None)
+    if target is not None:
+        ax.axhline(
+            20.0 * target["periods_mean"],
+            color="k",
+            ls=":",
+            label="20 paper-configuration experiments / s",
+        )
+    ax.legend(fontsize=7, loc="lower right")
     ax.set(
         xscale="log",
         yscale="log",
         xlabel="batch size (rovers)",
-        ylabel="10-lap learner experiments / s",
+        ylabel="rover control periods / s",
         title="Batch throughput (all cores)",
     )
     figure.savefig(out_dir / "throughput_vs_batch.png", dpi=110, bbox_inches="tight")
@@ -176,26 +186,39 @@ def _report(results, walls, plots, machine) -> list[str]:
         "## 2. Batch throughput (all cores)",
         "",
         "`python -m benchmarks.throughput OUT.json`: the learner in the compiled closed loop, "
-        f"vmapped over rovers, {thr[0]['steps']} control periods timed (best of 2, or one run "
-        "where it takes 5 s or more) after compilation; a 10-lap experiment counted as 2,423 "
-        "periods. The `sweep` rows are `terralearn.experiment.batch.sweep` (what `terralearn "
-        "sweep` runs): the batch split over the devices and each device's share run in chunks "
-        "of vmapped rovers, one chunk after another.",
+        "vmapped over rovers, compile time apart. Per-period rows: "
+        f"{next(r['steps'] for r in thr if not r.get('complete'))} control periods timed "
+        "(best of 2, or one run where it takes 5 s or more). Complete rows: every rover drives "
+        "its ten laps to its own end (one run); their rate of periods counts the periods the "
+        "runs drove, and the runs of a chunk last until its slowest is done. A ten-lap "
+        "experiment is 2,423 periods at the desired speed, but the learner's take longer "
+        "(the mean and the longest below), so a per-period rate over 2,423 is an upper bound "
+        "on the experiment rate, not the rate. The `sweep` rows are "
+        "`terralearn.experiment.batch.sweep` (what `terralearn sweep` runs): the batch split "
+        "over the devices and each device's share run in chunks of vmapped rovers, one chunk "
+        "after another.",
         "",
         "| learner configuration | rovers | compile [s] | wall [s] | rover-periods / s "
-        "| 10-lap experiments / s |",
-        "|---|---|---|---|---|---|",
+        "| periods per experiment, mean (longest) | 10-lap experiments / s |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in thr:
+        if r.get("complete"):
+            periods = f"{r['periods_mean']:.0f} ({r['periods_max']:.0f})"
+            rate = f"**{r['experiments_per_s']:.2f}**"
+        else:
+            periods = ""
+            rate = f"at most {r['nominal_experiments_per_s']:.2f} (2,423 periods each)"
         lines.append(
             f"| {r['config']} | {r['batch']} | {r['compile_s']:.1f} | {r['wall_s']:.3f} | "
-            f"{r['rover_steps_per_s']:.0f} | {r['experiments_per_s']:.3f} |"
+            f"{r['rover_steps_per_s']:.0f} | {periods} | {rate} |"
         )
-    best = max(thr, key=lambda r: r["experiments_per_s"])
+    done = [r for r in thr if r.get("complete")]
+    best = max(done, key=lambda r: r["experiments_per_s"])
     lines += [
         "",
-        f"Best: {best['experiments_per_s']:.3f} experiments/s ({best['config']} configuration, "
-        f"{best['batch']} rovers; target: 20, "
+        f"Best: {best['experiments_per_s']:.2f} complete ten-lap experiments/s "
+        f"({best['config']}, {best['batch']} rovers; target: 20, "
         f"{'met' if best['experiments_per_s'] >= 20 else 'not met'}). No GPU on this machine. "
         "What bounds it: `docs/learner.md` section 12.",
         "",

@@ -1,12 +1,17 @@
 """Batch throughput (issue 6, item 2): closed-loop learner experiments per wall second.
 
-``B`` rovers (seeds) run the compiled closed loop with the learner (the default
-configuration, and the paper's, Table 2) as one vmapped batch for ``steps`` control
-periods; compile time apart.
-A ten-lap experiment on the paper scenario is ``10 L / (V_d dt)`` = 2,423 control periods
-at the desired speed (the learner's runs take about that long), so
+Two kinds of rows, compile time apart:
 
-    experiments per second = B / (wall per step x 2,423).
+* **Per period**: ``B`` rovers (seeds) run the compiled closed loop with the learner (the
+  default configuration, and the paper's, Table 2) for ``steps`` control periods:
+  rover-periods per second, the cost of the loop itself.
+* **Complete experiments** (:data:`COMPLETE`): ``B`` rovers each drive ten laps, every run
+  to its own end, through :func:`~terralearn.experiment.batch.sweep`; experiments per
+  second is ``B`` over the wall time. A ten-lap experiment on the paper scenario is
+  ``10 L / (V_d dt)`` = 2,423 periods at the desired speed, but the learner's runs take
+  longer (the paper configuration's about 3,250 periods: its policy drives slower than
+  ``V_d``), and the runs of one chunk last until the chunk's slowest is done, so a rate of
+  periods divided by 2,423 (what this benchmark reported until 2026-12-24) overstates it.
 
 Measured on the cores this process may use. ``python -m benchmarks`` starts this part with
 ``--xla_force_host_platform_device_count`` set to that number of cores, so that the CPU shows as
@@ -58,10 +63,15 @@ SHARDED: dict[str, tuple[int, ...]] = {}
 #: configurations also run through ``terralearn.experiment.batch.sweep`` (split over the
 #: host devices, each device's share in chunks of ``CHUNK`` rovers), at these sizes
 SWEPT = {"paper": (1024,), "default": (1024,)}
+#: configurations run as complete ten-lap experiments through ``sweep``, at these sizes (the
+#: default configuration's 1,024-rover run would take some 7 minutes here)
+COMPLETE = {"paper": (1024,), "default": (64,)}
 #: rovers per chunk: 32 ran the paper configuration's 1,024-rover sweep 1.06x as fast as 64
 #: (medians of six alternated timings in one process; 128: 0.99x, 256: 0.97x of 64; in a
-#: second such run 16: 0.95x and 8: 0.75x of 32), the default configuration's 1.03x;
-#: `terralearn sweep`'s default stays 64 (docs/learner.md section 12, twenty-third round)
+#: second such run 16: 0.95x and 8: 0.75x of 32), the default configuration's 1.03x; and
+#: 256 complete ten-lap runs of the paper configuration 1.17x as fast as 64 (16: 0.88x,
+#: medians of three alternated runs; docs/learner.md section 12, twenty-fourth round), so
+#: `terralearn sweep`'s default is 32 as well
 CHUNK = 32
 
 
@@ -91,7 +101,17 @@ def _compiled(mode, name, scenario, learner, batch, steps, devices):
     return (lambda: jax.block_until_ready(compiled(keys))), label
 
 
-def run(configs=CONFIGS, steps=10, swept=None, after: Path | None = None) -> list[dict]:
+def _complete(name, scenario, learner, batch, devices):
+    """The compiled ten-lap sweep of ``batch`` rovers as a blocking call returning each
+    run's simulated time [s], and its row label."""
+    go = compile_sweep([scenario], [learner], range(batch), 10, chunk=CHUNK)
+    label = f"{name}, complete ten laps, sweep over {devices} device(s) in chunks of {CHUNK}"
+    return (lambda: go().metrics.sim_time_s.ravel()), label
+
+
+def run(
+    configs=CONFIGS, steps=10, swept=None, complete=None, after: Path | None = None
+) -> list[dict]:
     """Every row compiled first, then timed one after another; with ``after``, the timing
     starts once that file exists (``python -m benchmarks`` runs its memory part on one core
     meanwhile, and creates the file when it has finished, so that the rows are timed alone
@@ -108,17 +128,42 @@ def run(configs=CONFIGS, steps=10, swept=None, after: Path | None = None) -> lis
             if name in configs
         ]
     runs += [(name, configs[name][0], batches, "sweep") for name, batches in swept.items()]
+    complete = {n: b for n, b in COMPLETE.items() if n in configs} if complete is None else complete
+    runs += [(name, configs[name][0], batches, "complete") for name, batches in complete.items()]
     compiled = []
     for name, make_config, batches, mode in runs:
         learner = Learner.for_scenario(scenario, make_config())
         for batch in batches:
             start = time.perf_counter()
-            go, label = _compiled(mode, name, scenario, learner, batch, steps, devices)
-            compiled.append((go, label, batch, time.perf_counter() - start))
+            if mode == "complete":
+                go, label = _complete(name, scenario, learner, batch, devices)
+            else:
+                go, label = _compiled(mode, name, scenario, learner, batch, steps, devices)
+            compiled.append((go, label, batch, time.perf_counter() - start, mode))
     while after is not None and not after.exists():
         time.sleep(0.5)
     rows = []
-    for go, label, batch, compile_s in compiled:
+    for go, label, batch, compile_s, mode in compiled:
+        if mode == "complete":  # one run: every rover drives its ten laps
+            start = time.perf_counter()
+            sim_time = go()
+            wall = time.perf_counter() - start
+            periods = sim_time / float(scenario.dt)
+            rows.append(
+                {
+                    "config": label,
+                    "batch": batch,
+                    "steps": None,
+                    "complete": True,
+                    "compile_s": compile_s,
+                    "wall_s": wall,
+                    "periods_mean": float(periods.mean()),
+                    "periods_max": float(periods.max()),
+                    "rover_steps_per_s": float(periods.sum()) / wall,
+                    "experiments_per_s": batch / wall,
+                }
+            )
+            continue
         walls = []
         while len(walls) < 2 and sum(walls) < 5.0:  # best of 2, or one run of >= 5 s
             start = time.perf_counter()
@@ -132,8 +177,10 @@ def run(configs=CONFIGS, steps=10, swept=None, after: Path | None = None) -> lis
                 "steps": steps,
                 "compile_s": compile_s,
                 "wall_s": wall,
+                "complete": False,
                 "rover_steps_per_s": batch * steps / wall,
-                "experiments_per_s": batch / (wall / steps * per_experiment),
+                # at the desired speed's 2,423 periods: an upper bound, not an experiment rate
+                "nominal_experiments_per_s": batch / (wall / steps * per_experiment),
             }
         )
     return rows

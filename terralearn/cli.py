@@ -208,7 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument(
         "--warm-evidence", action="store_true", help="--warm-start: carry the saved evidence too"
     )
-    sw.add_argument("--chunk", type=_integer, default=64, help="runs vmapped together (64)")
+    sw.add_argument("--chunk", type=_integer, default=32, help="runs vmapped together (32)")
     sw.add_argument("--cores", type=_integer, help="CPU cores to use (default: all usable)")
     sw.add_argument("--out", metavar="FILE.parquet", help="write one row per run here")
     sw.add_argument("--force", action="store_true", help="replace an existing --out")

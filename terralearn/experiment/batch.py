@@ -116,7 +116,7 @@ def compile_sweep(
     *,
     steps: int | None = None,
     summary: Callable | None = final_result,
-    chunk: int = 64,
+    chunk: int = 32,
     devices: Sequence | None = None,
 ):
     """Compile the runs of every terrain (``scenarios[t]`` driven by ``controllers[t]``)
