@@ -61,11 +61,15 @@ CONFIGS = {
 #: each row is one more compilation of the loop, 35-45 s)
 SHARDED: dict[str, tuple[int, ...]] = {}
 #: configurations also run through ``terralearn.experiment.batch.sweep`` (split over the
-#: host devices, each device's share in chunks of ``CHUNK`` rovers), at these sizes
-SWEPT = {"paper": (1024,), "default": (1024,)}
-#: configurations run as complete ten-lap experiments through ``sweep``, at these sizes (the
-#: default configuration's 1,024-rover run would take some 7 minutes here)
-COMPLETE = {"paper": (1024,), "default": (64,)}
+#: host devices, each device's share in chunks of ``CHUNK`` rovers) for ``steps`` periods, at
+#: these sizes: none by default since the complete rows below run the same program to the
+#: end (each row here is one more compilation, 25-30 s)
+SWEPT: dict[str, tuple[int, ...]] = {}
+#: configurations run as complete ten-lap experiments through ``sweep``, at these sizes: 16
+#: and 2 chunks per device (the paper configuration's 1,024 took 119 s in a slow hour, the
+#: default configuration's would take some 8 minutes); more chunks run one after another at
+#: the same rate
+COMPLETE = {"paper": (512,), "default": (64,)}
 #: rovers per chunk: 32 ran the paper configuration's 1,024-rover sweep 1.06x as fast as 64
 #: (medians of six alternated timings in one process; 128: 0.99x, 256: 0.97x of 64; in a
 #: second such run 16: 0.95x and 8: 0.75x of 32), the default configuration's 1.03x; and
