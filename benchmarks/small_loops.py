@@ -198,7 +198,11 @@ def report(out: dict, machine: str) -> str:
         f"## Batch throughput ({batch['devices']} host devices, the paper configuration, {BATCH}"
         " rovers through `sweep`)",
         "",
-        "| threshold | calls | ten-lap experiments / s, median (range) |",
+        "Rates are 10 periods' rover-periods per second over the 2,423 periods of ten laps at"
+        " the desired speed: an upper bound on complete experiments per second (a learner's"
+        " ten laps take longer, `benchmarks/RESULTS.md`), and the ratio is what this compares.",
+        "",
+        "| threshold | calls | ten-lap experiments / s at 2,423 periods each, median (range) |",
         "|---|---|---|",
     ]
     for name, rates in batch["experiments_per_s"].items():
