@@ -214,13 +214,18 @@ def _report(results, walls, plots, machine) -> list[str]:
             f"{r['rover_steps_per_s']:.0f} | {periods} | {rate} |"
         )
     done = [r for r in thr if r.get("complete")]
-    best = max(done, key=lambda r: r["experiments_per_s"])
+    if done:
+        best = max(done, key=lambda r: r["experiments_per_s"])
+        verdict = (
+            f"Best: {best['experiments_per_s']:.2f} complete ten-lap experiments/s "
+            f"({best['config']}, {best['batch']} rovers; target: 20, "
+            f"{'met' if best['experiments_per_s'] >= 20 else 'not met'})."
+        )
+    else:
+        verdict = "No complete ten-lap rows in this run, so no experiment rate (target: 20)."
     lines += [
         "",
-        f"Best: {best['experiments_per_s']:.2f} complete ten-lap experiments/s "
-        f"({best['config']}, {best['batch']} rovers; target: 20, "
-        f"{'met' if best['experiments_per_s'] >= 20 else 'not met'}). No GPU on this machine. "
-        "What bounds it: `docs/learner.md` section 12.",
+        f"{verdict} No GPU on this machine. What bounds it: `docs/learner.md` section 12.",
         "",
         "## 3. Identification against established libraries",
         "",

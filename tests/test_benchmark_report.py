@@ -1,0 +1,46 @@
+"""``python -m benchmarks``'s report from stored results (``benchmarks/RESULTS.json``): the
+throughput section gives complete experiments as the rate and the per-period rows' rate over
+2,423 periods as an upper bound only."""
+
+import copy
+import json
+from pathlib import Path
+
+from benchmarks.__main__ import _report
+
+RESULTS = json.loads((Path(__file__).parents[1] / "benchmarks" / "RESULTS.json").read_text())
+WALLS = {"latency": 1.0, "memory": 1.0, "throughput": 1.0, "identification": 1.0, "total": 4.0}
+
+
+def _throughput_section(results) -> list[str]:
+    lines = _report(results, WALLS, [], "test machine")
+    start = lines.index("## 2. Batch throughput (all cores)")
+    end = lines.index("## 3. Identification against established libraries")
+    return lines[start:end]
+
+
+def test_the_rate_is_that_of_complete_experiments():
+    section = _throughput_section(RESULTS)
+    rows = [line for line in section if line.startswith("| ") and "configuration" not in line]
+    complete = [r for r in RESULTS["throughput"] if r.get("complete")]
+    assert complete and len(rows) == len(RESULTS["throughput"])
+    for row, result in zip(rows, RESULTS["throughput"], strict=True):
+        if result.get("complete"):
+            # rovers over the wall time, and the periods each experiment drove
+            assert f"**{result['batch'] / result['wall_s']:.2f}**" in row
+            assert f"{result['periods_mean']:.0f} ({result['periods_max']:.0f})" in row
+            assert result["periods_mean"] > 2423  # a learner's ten laps take longer
+        else:
+            assert "at most" in row and "(2,423 periods each)" in row
+    best = max(complete, key=lambda r: r["experiments_per_s"])
+    verdict = next(line for line in section if line.startswith("Best: "))
+    assert f"{best['experiments_per_s']:.2f} complete ten-lap experiments/s" in verdict
+    assert ("not met" in verdict) == (best["experiments_per_s"] < 20)
+
+
+def test_without_complete_rows_it_reports_no_experiment_rate():
+    results = copy.deepcopy(RESULTS)
+    results["throughput"] = [r for r in results["throughput"] if not r.get("complete")]
+    section = _throughput_section(results)
+    assert not any(line.startswith("Best: ") for line in section)
+    assert any("no experiment rate" in line for line in section)
