@@ -37,7 +37,9 @@ from ..scenario import Scenario
 from ..tracks import nearest, progress_increment
 
 #: control periods per block of the closed loop: each block's records are written into the
-#: trace at once; under vmap each period of a block passes over the block's buffers
+#: trace at once; under vmap each period of a block passes over the block's buffers. 8, 32
+#: and 128 ran 256 complete ten-lap learner runs at the same rate within noise
+#: (docs/learner.md section 12, twenty-fourth round)
 BLOCK = 32
 
 
