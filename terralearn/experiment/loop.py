@@ -16,9 +16,10 @@ the duration of the period that ended with this measurement, by the rover's cloc
 With ``Scenario.known_state`` the controller observes the true state instead of the
 estimator's (a diagnostic: perfect sensing; the estimator is not run).
 The whole loop is compiled, and jits and vmaps over seeds and scenarios. It stops one
-step after the lap target is reached (a ``jax.lax.while_loop`` over preallocated trace
-buffers of length ``steps``); that step and all later entries have ``active = False``
-and are excluded from the metrics (later entries stay zero).
+step after the lap target is reached (a ``jax.lax.scan`` over blocks of :data:`BLOCK`
+periods, each a ``jax.lax.while_loop`` that stops there, the blocks' records making the
+trace of length ``steps``); that step and all later entries have ``active = False`` and
+are excluded from the metrics (later entries stay zero).
 """
 
 from __future__ import annotations
