@@ -243,8 +243,8 @@ def closed_loop(
     # ``while_loop`` runs until every rover is done, and JAX's batching of one whose
     # condition differs between rovers selects between the new and the old value of its
     # whole carry at each iteration: with the trace's buffers in that carry, each period
-    # cost a pass over every rover's whole trace (a ten-lap batch at 9,689 periods of
-    # budget ran at half the rate of one at 2,700, docs/learner.md section 12). So the
+    # cost a pass over every rover's whole trace (256 ten-lap learner runs took 1.47x the
+    # time they take in blocks, docs/learner.md section 12, twenty-fourth round). So the
     # periods run in blocks of ``BLOCK``: a scan over the blocks, whose outputs are the
     # trace, and in each block a while loop that carries that block's buffers only. Once
     # every rover is done, the remaining blocks run no period.
