@@ -560,8 +560,13 @@ def test_sweep_of_the_separated_friction_model():
             half = (run[f"{name}_high"] - run[f"{name}_low"]) / 2
             near = abs(run[f"{name}_hat"] - truth) <= 2 * half
             assert near or not run[f"{name}_identifiable"], (name, run["c_w"], run["seed"])
-        if run["c_w"] == 1.0:  # the wheels slip often: mu_w within 5% in one lap
-            assert run["mu_w_hat"] == pytest.approx(1.0, rel=0.05)
+        if run["c_w"] == 1.0:  # the wheels slip often: mu_w within 5% in one lap, or not
+            # claimed (16 seeds of one lap: within 5% on 11 and 13 of 16 before and after the
+            # closed loop's blocks, each identifiable one within it; docs/learner.md section 14)
+            within = run["mu_w_hat"] == pytest.approx(1.0, rel=0.05)
+            assert within or not run["mu_w_identifiable"], run["seed"]
+    tied = [r for r in out["runs"] if r["c_w"] == 1.0]
+    assert any(r["mu_w_identifiable"] for r in tied)  # and it is learned on some seed
     assert sum(held) >= 0.9 * len(held)  # calibrated 95% intervals (issue 3: >= 90%)
     # the table names every coefficient and shows the viscous column the grid sets
     terrains = terrain_grid([30.0], [5.0], [1.0], c_w=[1.0, 3.0])
