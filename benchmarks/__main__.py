@@ -98,8 +98,10 @@ def _plots(latency, throughput, out_dir: Path) -> list[str]:
         for r in rows:
             marker = "*" if r.get("complete") else "s" if "sweep" in r["config"] else "o"
             ax.plot(r["batch"], r["rover_steps_per_s"], marker, color=line.get_color(), ms=8)
-    ax.plot([], [], "ks", label="through sweep, 10 periods (both cores, chunks)")
-    ax.plot([], [], "k*", label="complete ten-lap experiments (sweep)")
+    if any("sweep" in r["config"] and not r.get("complete") for r in throughput):
+        ax.plot([], [], "ks", label="through sweep, 10 periods (both cores, chunks)")
+    if any(r.get("complete") for r in throughput):
+        ax.plot([], [], "k*", label="complete ten-lap experiments (sweep)")
     target = next((r for r in throughput if r.get("complete") and "paper" in r["config"]), None)
     if target is not None:
         ax.axhline(

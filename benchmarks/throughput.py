@@ -9,7 +9,7 @@ Two kinds of rows, compile time apart:
   to its own end, through :func:`~terralearn.experiment.batch.sweep`; experiments per
   second is ``B`` over the wall time. A ten-lap experiment on the paper scenario is
   ``10 L / (V_d dt)`` = 2,423 periods at the desired speed, but the learner's runs take
-  longer (the paper configuration's about 3,250 periods: its policy drives slower than
+  longer (the paper configuration's about 3,300 periods: its policy drives slower than
   ``V_d``), and the runs of one chunk last until the chunk's slowest is done, so a rate of
   periods divided by 2,423 (what this benchmark reported until 2026-12-24) overstates it.
 
@@ -93,24 +93,21 @@ def _sharded_keys(keys):
 def _compiled(mode, name, scenario, learner, batch, steps, devices):
     """The compiled batch of ``batch`` rovers for ``steps`` periods as a blocking call of no
     arguments, and its row label: ``mode`` ``"vmap"`` (one vmapped batch), ``"sharded"``
-    (that batch split over the devices) or ``"sweep"`` (:func:`compile_sweep`)."""
+    (that batch split over the devices), ``"sweep"`` (:func:`compile_sweep`) or
+    ``"complete"`` (ten laps through it, every run to its end)."""
     if mode == "sweep":
         go = compile_sweep([scenario], [learner], range(batch), 100, steps=steps, chunk=CHUNK)
         return go, f"{name}, sweep over {devices} device(s) in chunks of {CHUNK}"
+    if mode == "complete":  # ten laps each, to each run's end; the call gives each run's T_f
+        go = compile_sweep([scenario], [learner], range(batch), 10, chunk=CHUNK)
+        label = f"{name}, complete ten laps, sweep over {devices} device(s) in chunks of {CHUNK}"
+        return (lambda: go().metrics.sim_time_s.ravel()), label
     keys = jax.random.split(jax.random.key(0), batch)
     if mode == "sharded":
         keys = _sharded_keys(keys)
     compiled = _batch(scenario, learner, steps).lower(keys).compile()
     label = f"{name}, sharded over {devices} devices" if mode == "sharded" else name
     return (lambda: jax.block_until_ready(compiled(keys))), label
-
-
-def _complete(name, scenario, learner, batch, devices):
-    """The compiled ten-lap sweep of ``batch`` rovers as a blocking call returning each
-    run's simulated time [s], and its row label."""
-    go = compile_sweep([scenario], [learner], range(batch), 10, chunk=CHUNK)
-    label = f"{name}, complete ten laps, sweep over {devices} device(s) in chunks of {CHUNK}"
-    return (lambda: go().metrics.sim_time_s.ravel()), label
 
 
 def run(
@@ -139,10 +136,7 @@ def run(
         learner = Learner.for_scenario(scenario, make_config())
         for batch in batches:
             start = time.perf_counter()
-            if mode == "complete":
-                go, label = _complete(name, scenario, learner, batch, devices)
-            else:
-                go, label = _compiled(mode, name, scenario, learner, batch, steps, devices)
+            go, label = _compiled(mode, name, scenario, learner, batch, steps, devices)
             compiled.append((go, label, batch, time.perf_counter() - start, mode))
     while after is not None and not after.exists():
         time.sleep(0.5)

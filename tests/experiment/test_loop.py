@@ -238,8 +238,8 @@ def test_a_batch_stops_each_run_at_its_own_lap_target_across_blocks():
 def test_the_batched_loop_carries_no_trace_length_buffer():
     # under vmap a while loop whose condition differs between rovers selects its whole carry
     # at every iteration; the trace (``steps`` long) must not be in any while loop's carry,
-    # only a block of it (docs/learner.md section 12: that pass over every rover's whole trace
-    # per period halved a ten-lap batch's rate)
+    # only a block of it (docs/learner.md section 12: with that pass over every rover's whole
+    # trace per period, 256 ten-lap learner runs took 1.47x the time)
     from terralearn.experiment.loop import BLOCK, closed_loop
 
     scenario = Scenario.paper()
