@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._io import atomic_write, checked_header
+from .._packing import unpacked
 
 FORMAT = "terralearn-learner-state"
 #: 2: the learner's state holds each step's period (``LearnerState.periods``); a version 1
@@ -86,9 +87,10 @@ def _summary(online, state) -> dict:
 
 
 def save(path: str | Path, online, state, time, metadata: dict | None = None) -> None:
-    """Write ``state`` (what :meth:`OnlineLearner.init` and ``step`` return) after the step
-    at ``time`` [s] to ``path``, atomically: a reader finds the old file or the new one,
-    never half of one."""
+    """Write ``state`` (what :meth:`OnlineLearner.init` and ``step`` return, the compiled
+    step's packed state included) after the step at ``time`` [s] to ``path``, atomically: a
+    reader finds the old file or the new one, never half of one."""
+    state = unpacked(state)
     leaves = jax.tree.leaves(state)
     key_impls = [str(jax.random.key_impl(x)) for x in leaves if _is_key(x)]
     header = {

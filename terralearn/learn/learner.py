@@ -34,6 +34,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .. import sensing
 from .._batching import row_vmap
+from .._packing import PackedTree
 from .._types import Key
 from ..control import BaselineParams, Observation, baseline_policy, observe, takes
 from ..dynamics import MoreauStepper
@@ -1868,19 +1869,33 @@ class OnlineLearner(eqx.Module):
         a rover whose first override comes mid-drive does not stop to compile the step
         again. ``period`` shapes the program: tell it at every call or at none.
         ``ValueError`` naming the argument for a time that is not a finite number, and
-        (as :meth:`step`) for a measurement or ``applied`` of the wrong shape."""
+        (as :meth:`step`) for a measurement or ``applied`` of the wrong shape.
+
+        The state it returns, and its ``info``, are :class:`~terralearn._packing.PackedTree`
+        s: each one buffer, bit for bit the tree (a call that passed the state's 55 arrays
+        and the info's 22 in and out spent a third of the default step on them,
+        ``docs/learner.md`` section 12). Pass the state back as it is; its fields, and the
+        info's (``info.estimates``), read as the tree's (``state.unpack()`` gives the whole
+        tree, NumPy arrays on the host); :meth:`save` takes either. A tree state (``init``'s,
+        :meth:`restore`'s, an edited one) is packed on the way in."""
         dynamic, static = eqx.partition(self, eqx.is_array)
         untold = np.full(2, np.nan, np.float32) if takes(self.learner, "applied") else None
 
         @jax.jit
         def compiled(state, measurement, time, applied, period):
-            return eqx.combine(dynamic, static).step(state, measurement, time, applied, period)
+            online = eqx.combine(dynamic, static)
+            state, action, info = online.step(state.unpack(), measurement, time, applied, period)
+            return PackedTree.of(state), action, PackedTree.of(info)
+
+        pack = jax.jit(PackedTree.of)
 
         def step(state, measurement, time, applied=None, period=None):
             applied = untold if applied is None else np.asarray(applied, np.float32)
             period = None if period is None else np.float32(period)  # NaN: scenario.dt
             if isinstance(measurement, (list, tuple)):  # one array, not a pytree of numbers
                 measurement = np.asarray(measurement, np.float32)
+            if not isinstance(state, PackedTree):
+                state = pack(state)
             return compiled(state, measurement, _seconds("time", time), applied, period)
 
         step.compiled = compiled  # the jitted function (its cache: one program per signature)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from terralearn import Scenario
+from terralearn._packing import Layout, PackedTree
 from terralearn.experiment import simulate
 from terralearn.experiment.learner_run import online_step_times
 from terralearn.experiment.run import default_steps
@@ -169,19 +170,56 @@ def test_compiled_step_gives_the_filter_jit_actions(icy_run, shared_program):
 
 @ONLINE
 def test_online_state_keeps_its_types_so_the_step_compiles_once(icy_run, shared_program):
-    # init's state and the state a step returns have the same dtypes and weak types: a
-    # mismatch would make the rover's second call compile the whole step again (seconds)
+    # init's state and the state a step returns have the same layout (structure, dtypes,
+    # shapes): a mismatch would make the rover's second call compile the whole step again
+    # (seconds); the compiled step takes and returns the state packed, one buffer
     scenario, learner, result = icy_run
     online = OnlineLearner(learner=learner, scenario=scenario)
-    z = result.trace.measurement[:2]
+    z = result.trace.measurement[:3]
     state = online.init(jax.random.key(7), z[0])
     with shared_program("icy-step"):
-        after, _, _ = online.compiled_step()(state, z[1], np.float32(0.2))
+        step = online.compiled_step()
+        after, _, _ = step(state, z[1], np.float32(0.2))
+        step(after, z[2], np.float32(0.4))
+    assert isinstance(after, PackedTree) and after.layout == Layout.of(state)
+    assert step.compiled._cache_size() == 1
 
-    def kinds(tree):
-        return [(x.dtype, getattr(x, "weak_type", None), x.shape) for x in jax.tree.leaves(tree)]
 
-    assert kinds(state) == kinds(after)
+@ONLINE
+def test_the_packed_step_gives_the_unpacked_programs_numbers(icy_run, shared_program):
+    # the compiled step passes its state and info as one buffer each (the packing itself is
+    # exact, tests/test_packing.py); against the same step compiled with the trees passed as
+    # they are, XLA's program differs and may round differently (a few 1e-7 relative in
+    # the evidence's score products, measured), so: the same actions, every state and info
+    # entry within float rounding, every integer and flag equal, over 40 periods
+    scenario, learner, result = icy_run
+    online = OnlineLearner(learner=learner, scenario=scenario)
+    dynamic, static = eqx.partition(online, eqx.is_array)
+    untold = np.full(2, np.nan, np.float32)
+    plain = jax.jit(lambda s, z, t: eqx.combine(dynamic, static).step(s, z, t, untold, None))
+    with shared_program("icy-step"):
+        packed_step = online.compiled_step()
+    z = result.trace.measurement[:40]
+    packed = tree = online.init(jax.random.key(7), z[0])
+
+    def close(a, b):
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+            if jnp.issubdtype(y.dtype, jax.dtypes.prng_key):
+                x, y = jax.random.key_data(x), jax.random.key_data(y)
+            x, y = np.asarray(x), np.asarray(y)
+            assert x.dtype == y.dtype and x.shape == y.shape
+            if np.issubdtype(y.dtype, np.floating):
+                np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-9)
+            else:
+                np.testing.assert_array_equal(x, y)
+
+    for k in range(40):
+        packed, action_p, info_p = packed_step(packed, z[k], np.float32(k * 0.2))
+        tree, action_t, info_t = plain(tree, z[k], np.float32(k * 0.2))
+        np.testing.assert_allclose(np.asarray(action_p), np.asarray(action_t), rtol=0, atol=1e-6)
+        close(packed.unpack(), tree)
+        close(info_p.unpack(), info_t)
+    assert int(info_p.acted) == int(info_t.acted)  # fields read through the packed info
 
 
 def test_the_rovers_calls_refuse_a_pose_or_time_they_cannot_use(icy_run):
