@@ -57,6 +57,22 @@ class _Part:
         return data, wall
 
 
+def _round_medians(lat) -> list[str]:
+    """The line (and a blank one) of the main latency rows' round medians, where they have
+    them (results written before stop 48 do not)."""
+    rows = (
+        ("paper", "paper"),
+        ("default", "default"),
+        ("four coefficients", "default_viscous_coulomb"),
+    )
+    parts = [
+        f"{name} " + " / ".join(f"{m:.2f}" for m in lat[key]["round_medians_ms"])
+        for name, key in rows
+        if "round_medians_ms" in lat.get(key, {})
+    ]
+    return [f"Medians of the rounds [ms]: {'; '.join(parts)}.", ""] if parts else []
+
+
 def _plots(latency, throughput, out_dir: Path) -> list[str]:
     import matplotlib
 
@@ -144,7 +160,9 @@ def _report(results, walls, plots, machine) -> list[str]:
         "## 1. Online step latency (one core, after compilation)",
         "",
         "`python -m benchmarks.latency OUT.json` pinned to one core. One Python call per control "
-        "period on replayed measurements of a baseline drive (paper scenario).",
+        "period on replayed measurements of a baseline drive (paper scenario). The terralearn rows "
+        "of this table time their steps in rounds, the configurations taking turns, pooled (the "
+        "rounds' own medians below the table).",
         "",
         "| implementation | configuration | steps | compile [s] | median [ms] | p99 [ms] | max [ms] |",
         "|---|---|---|---|---|---|---|",
@@ -166,6 +184,7 @@ def _report(results, walls, plots, machine) -> list[str]:
             lat["default_viscous_coulomb"],
         ),
         "",
+        *_round_medians(lat),
         f"terralearn's step is {numpy_row['median_ms'] / paper['median_ms']:.0f}x faster than the "
         f"NumPy implementation of the same step (medians) and "
         f"{PAPER_STEP_MS / paper['median_ms']:.0f}x faster than the paper's "

@@ -15,7 +15,7 @@ import jax
 import numpy as np
 
 from terralearn import Scenario
-from terralearn.experiment.learner_run import online_step_times
+from terralearn.experiment.learner_run import online_step_timer, online_step_times
 from terralearn.experiment.run import baseline_controller, simulate
 from terralearn.learn import Learner, LearnerConfig, ViscousCoulombModel
 
@@ -58,19 +58,51 @@ def _stats(times, compile_s) -> dict:
     }
 
 
+#: the main rows (paper, default, four coefficients) time their steps in this many rounds,
+#: the configurations taking turns, pooled into one median: a slow spell of this shared host
+#: (one at stop 48 put a row at 1.4x its other runs) then falls on every row alike. Each
+#: configuration is compiled once for all its rounds.
+ROUNDS = 3
+
+
+def rounds_rows(scenario, configs: dict, zs, rounds: int = ROUNDS) -> dict:
+    """``{name: stats}`` for ``configs`` (``name: (config, model)``), their steps timed in
+    ``rounds`` rounds taking turns and pooled; each row adds its rounds' medians."""
+    timers = {
+        name: online_step_timer(Learner.for_scenario(scenario, config, model=model), scenario)
+        for name, (config, model) in configs.items()
+    }
+    times = {name: [] for name in configs}
+    compile_s = {}
+    for r in range(rounds):
+        for name, timer in timers.items():
+            start = time.perf_counter()
+            t, _ = timer(jax.random.key(0), zs)
+            if r == 0:  # the first round compiles (its two warm-up calls)
+                compile_s[name] = time.perf_counter() - start - t.sum()
+            times[name].append(t)
+    out = {}
+    for name in configs:
+        out[name] = _stats(np.concatenate(times[name]), compile_s[name])
+        out[name]["round_medians_ms"] = [float(np.median(t) * 1e3) for t in times[name]]
+    return out
+
+
 def run(steps=300, numpy_steps=100, sizes=(8, 64, 512), horizons=(1, 2, 20)) -> dict:
     scenario = Scenario.paper()
     zs = measurements(scenario, steps)
     paper = LearnerConfig.paper()
-    out = {
-        "paper": jax_row(scenario, paper, zs),
-        "default": jax_row(scenario, LearnerConfig(), zs),
-        # four coefficients (docs/learner.md section 14): what a richer structure costs
-        "default_viscous_coulomb": jax_row(scenario, LearnerConfig(), zs, ViscousCoulombModel()),
-        "numpy_paper": numpy_row(scenario, paper, zs[:numpy_steps]),
-        "sizes": {},
-        "horizons": {},
-    }
+    out = rounds_rows(
+        scenario,
+        {
+            "paper": (paper, None),
+            "default": (LearnerConfig(), None),
+            # four coefficients (docs/learner.md section 14): what a richer structure costs
+            "default_viscous_coulomb": (LearnerConfig(), ViscousCoulombModel()),
+        },
+        zs,
+    )
+    out.update(numpy_paper=numpy_row(scenario, paper, zs[:numpy_steps]), sizes={}, horizons={})
     for size in sizes:
         config = dataclasses.replace(paper, dynamics_size=size, control_size=size)
         out["sizes"][size] = out["paper"] if size == 8 else jax_row(scenario, config, zs)
