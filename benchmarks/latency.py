@@ -60,8 +60,8 @@ def _stats(times, compile_s) -> dict:
 
 #: the main rows (paper, default, four coefficients) time their steps in this many rounds,
 #: the configurations taking turns, pooled into one median: a slow spell of this shared host
-#: (one at stop 48 put a row at 1.4x its other runs) then falls on every row alike. Each
-#: configuration is compiled once for all its rounds.
+#: (at stop 48 two rows came out 1.5x and 1.7x their standalone runs) then falls on every row
+#: alike. Each configuration is compiled once for all its rounds.
 ROUNDS = 3
 
 
