@@ -62,6 +62,9 @@ class Layout:
             entries.append((shape, dtype, None, size))
         return cls(treedef, tuple(entries))
 
+    def __deepcopy__(self, memo):  # immutable; a copied tree structure may not unflatten
+        return self
+
     def pack(self, tree) -> jax.Array:
         """``tree``'s leaves as one ``uint32`` vector (traceable)."""
         parts = []
@@ -121,6 +124,15 @@ class PackedTree:
 
     def tree_flatten(self):
         return (self.words,), self.layout
+
+    def __copy__(self):
+        return PackedTree(self.words, self.layout)
+
+    def __deepcopy__(self, memo):  # the words are an immutable array, the layout immutable
+        return PackedTree(self.words, self.layout)
+
+    def __reduce__(self):  # pickled as the tree itself, packed again when loaded
+        return PackedTree.of, (self.unpack(),)
 
     @classmethod
     def tree_unflatten(cls, layout, children):

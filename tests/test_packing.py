@@ -1,5 +1,9 @@
 """``PackedTree``: a pytree as one buffer of 32-bit words, bit for bit."""
 
+import copy
+import pickle
+
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -74,3 +78,22 @@ def test_a_leaf_of_another_width_is_refused_by_name():
         Layout.of({"half": jnp.zeros(2, jnp.float16)})
     with pytest.raises(TypeError, match="dtype int8"):
         PackedTree.of([jnp.zeros(2, jnp.int8)])
+
+
+class _State(eqx.Module):
+    mean: jax.Array
+    key: jax.Array
+    flags: jax.Array
+
+
+def test_a_packed_tree_copies_and_pickles_as_the_tree_it_holds():
+    # a rover branching its state (copy.deepcopy) or writing it with pickle gets a state of
+    # the same layout, so a compiled step takes it without compiling again, and the same bits
+    state = PackedTree.of(
+        (_State(jnp.arange(3.0), jax.random.key(1), jnp.array([True, False])), jnp.int32(4))
+    )
+    state.unpack()  # a cached tree is no obstacle either
+    for other in (copy.copy(state), copy.deepcopy(state), pickle.loads(pickle.dumps(state))):
+        assert isinstance(other, PackedTree) and other.layout == state.layout
+        np.testing.assert_array_equal(np.asarray(other.words), np.asarray(state.words))
+        assert _bits(other.unpack()) == _bits(state.unpack())
