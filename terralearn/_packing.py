@@ -23,6 +23,7 @@ on the tree itself.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -80,22 +81,37 @@ class Layout:
             return jnp.zeros((0,), jnp.uint32)
         return jnp.concatenate(parts)
 
+    @functools.cached_property
+    def _plan(self) -> tuple:
+        """Per leaf: its words' start and end, its kind, dtype, shape and key implementation
+        (worked out once: a rover reading a packed info every period unpacks it each time)."""
+        plan, offset = [], 0
+        for shape, dtype, impl, n in self.leaves:
+            kind = "key" if dtype is None else "bool" if dtype == np.bool_ else "word"
+            plan.append((offset, offset + n, kind, dtype, shape, impl))
+            offset += n
+        return tuple(plan)
+
     def unpack(self, words):
         """The tree from ``words``: NumPy arrays (and JAX key arrays) for a NumPy ``words``,
         JAX arrays for a JAX array or a tracer."""
         host = isinstance(words, np.ndarray)
-        leaves, offset = [], 0
-        for shape, dtype, impl, n in self.leaves:
-            chunk = words[offset : offset + n]
-            offset += n
-            if dtype is None:
+        views = {}  # on the host: the words as each dtype once, each leaf a slice of one
+        leaves = []
+        for start, stop, kind, dtype, shape, impl in self._plan:
+            if host and kind == "word":
+                if dtype not in views:
+                    views[dtype] = words.view(dtype)
+                leaves.append(views[dtype][start:stop].reshape(shape))
+                continue
+            chunk = words[start:stop]
+            if kind == "key":
                 size = int(np.prod(shape, dtype=np.int64))
-                data = jnp.asarray(chunk).reshape(shape + ((n // size,) if size else (0,)))
+                per_key = (stop - start) // size if size else 0
+                data = jnp.asarray(chunk).reshape(shape + (per_key,))
                 leaves.append(jax.random.wrap_key_data(data, impl=impl))
-            elif dtype == np.bool_:
+            elif kind == "bool":
                 leaves.append((chunk != 0).reshape(shape))
-            elif host:
-                leaves.append(chunk.view(dtype).reshape(shape))
             else:
                 leaves.append(jax.lax.bitcast_convert_type(chunk, dtype).reshape(shape))
         return jax.tree.unflatten(self.treedef, leaves)
