@@ -211,7 +211,8 @@ def _report(results, walls, plots, machine) -> list[str]:
         f"{next(r['steps'] for r in thr if not r.get('complete'))} control periods timed "
         "(best of 2, or one run where it takes 5 s or more). Complete rows: every rover drives "
         "its ten laps to its own end (one run); their rate of periods counts the periods the "
-        "runs drove, and the runs of a chunk last until its slowest is done. A ten-lap "
+        "runs drove, and the runs of a chunk last until its slowest is done (the share of a "
+        "row's chunk-periods that its runs drove: `driven`). A ten-lap "
         "experiment is 2,423 periods at the desired speed, but the learner's take longer "
         "(the mean and the longest below), so a per-period rate over 2,423 is an upper bound "
         "on the experiment rate, not the rate. The `sweep` rows are "
@@ -226,6 +227,8 @@ def _report(results, walls, plots, machine) -> list[str]:
     for r in thr:
         if r.get("complete"):
             periods = f"{r['periods_mean']:.0f} ({r['periods_max']:.0f})"
+            if "chunk_efficiency" in r:
+                periods += f"; driven {r['chunk_efficiency']:.3f}"
             rate = f"**{r['experiments_per_s']:.2f}**"
         else:
             periods = ""

@@ -29,6 +29,7 @@ from pathlib import Path
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from terralearn import Scenario
 from terralearn.experiment.batch import compile_sweep
@@ -77,6 +78,24 @@ COMPLETE = {"paper": (512,), "default": (64,)}
 #: medians of three alternated runs; docs/learner.md section 12, twenty-fourth round), so
 #: `terralearn sweep`'s default is 32 as well
 CHUNK = 32
+
+
+def chunk_efficiency(periods, devices: int, chunk: int) -> float:
+    """The share of the periods a sweep's chunks ran that its runs drove: ``periods`` (each
+    run's, in run order) split as :func:`~terralearn.experiment.batch.compile_sweep` splits
+    the runs (each device a contiguous share, the last run repeated up to a multiple of the
+    devices; each share in consecutive chunks of ``chunk``, the rest as one smaller chunk),
+    where a chunk runs as long as its longest run."""
+    periods = np.asarray(periods, float)
+    total = periods.size
+    per_device = -(-total // devices)
+    padded = periods[np.minimum(np.arange(per_device * devices), total - 1)]
+    ran = 0.0
+    for share in padded.reshape(devices, per_device):
+        for start in range(0, per_device, chunk):
+            block = share[start : start + chunk]
+            ran += block.max() * block.size
+    return float(periods.sum() / ran)
 
 
 def _sharded_keys(keys):
@@ -157,6 +176,7 @@ def run(
                     "wall_s": wall,
                     "periods_mean": float(periods.mean()),
                     "periods_max": float(periods.max()),
+                    "chunk_efficiency": chunk_efficiency(periods, devices, CHUNK),
                     "rover_steps_per_s": float(periods.sum()) / wall,
                     "experiments_per_s": batch / wall,
                 }

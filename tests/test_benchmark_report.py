@@ -44,3 +44,16 @@ def test_without_complete_rows_it_reports_no_experiment_rate():
     section = _throughput_section(results)
     assert not any(line.startswith("Best: ") for line in section)
     assert any("no experiment rate" in line for line in section)
+
+
+def test_the_chunks_efficiency_counts_each_chunk_at_its_longest_run():
+    from benchmarks.throughput import chunk_efficiency
+
+    # one device, chunks of 2: (1, 2) runs 2 periods twice, (3, 4) 4 twice: 10 of 12 driven
+    assert chunk_efficiency([1, 2, 3, 4], 1, 2) == 10 / 12
+    # equal runs waste nothing, however chunked; a run repeated to fill the devices does
+    assert chunk_efficiency([5] * 6, 2, 2) == 1.0 == chunk_efficiency([5] * 6, 1, 4)
+    assert chunk_efficiency([5] * 7, 2, 3) == 7 / 8
+    # two devices of 3 (the last run repeated once), chunks of 2 then 1:
+    # device 0 (1, 1)(4): 2 + 4, device 1 (2, 2)(2 repeated): 4 + 2; 10 driven of 12
+    assert chunk_efficiency([1, 1, 4, 2, 2], 2, 2) == 10 / 12
