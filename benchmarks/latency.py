@@ -15,7 +15,7 @@ import jax
 import numpy as np
 
 from terralearn import Scenario
-from terralearn.experiment.learner_run import online_step_timer, online_step_times
+from terralearn.experiment.learner_run import online_step_timer
 from terralearn.experiment.run import baseline_controller, simulate
 from terralearn.learn import Learner, LearnerConfig, ViscousCoulombModel
 
@@ -30,11 +30,8 @@ def measurements(scenario: Scenario, steps: int) -> np.ndarray:
 
 
 def jax_row(scenario, config, zs, model=None) -> dict:
-    learner = Learner.for_scenario(scenario, config, model=model)
-    start = time.perf_counter()
-    times, _ = online_step_times(learner, scenario, jax.random.key(0), zs)
-    total = time.perf_counter() - start
-    return _stats(times, total - times.sum())
+    """One configuration's row, timed in one round (:func:`rounds_rows`)."""
+    return rounds_rows(scenario, {"row": (config, model)}, zs, rounds=1)["row"]
 
 
 def numpy_row(scenario, config, zs) -> dict:
