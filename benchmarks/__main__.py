@@ -96,9 +96,10 @@ def _plots(latency, throughput, out_dir: Path) -> list[str]:
     figure.savefig(out_dir / "latency_vs_population.png", dpi=110, bbox_inches="tight")
     names.append("latency_vs_population.png")
     figure, ax = plt.subplots(figsize=(6, 3.5))
-    # one line per learner configuration through its per-period rows (a row's label is the
-    # configuration, then how the batch ran); squares: the rows through ``sweep``, stars:
-    # complete ten-lap experiments (their periods actually driven per second)
+    # per learner configuration, a solid line through its per-period rows (a row's label is
+    # the configuration, then how the batch ran) and a dashed one through its complete
+    # ten-lap experiments (stars: their periods actually driven per second); squares: the
+    # per-period rows through ``sweep``
     for config in dict.fromkeys(r["config"].split(",")[0] for r in throughput):
         rows = sorted(
             (r for r in throughput if r["config"].split(",")[0] == config),
@@ -111,14 +112,23 @@ def _plots(latency, throughput, out_dir: Path) -> list[str]:
             "-",
             label=f"learner, {config} configuration",
         )
+        complete = [r for r in rows if r.get("complete")]
+        ax.plot(
+            [r["batch"] for r in complete],
+            [r["rover_steps_per_s"] for r in complete],
+            "--",
+            color=line.get_color(),
+        )
         for r in rows:
             marker = "*" if r.get("complete") else "s" if "sweep" in r["config"] else "o"
             ax.plot(r["batch"], r["rover_steps_per_s"], marker, color=line.get_color(), ms=8)
     if any("sweep" in r["config"] and not r.get("complete") for r in throughput):
         ax.plot([], [], "ks", label="through sweep, 10 periods (both cores, chunks)")
     if any(r.get("complete") for r in throughput):
-        ax.plot([], [], "k*", label="complete ten-lap experiments (sweep)")
-    target = next((r for r in throughput if r.get("complete") and "paper" in r["config"]), None)
+        ax.plot([], [], "k*--", label="complete ten-lap experiments (sweep)")
+    # the experiment's length from the largest batch of complete paper-configuration runs
+    paper_complete = [r for r in throughput if r.get("complete") and "paper" in r["config"]]
+    target = max(paper_complete, key=lambda r: r["batch"], default=None)
     if target is not None:
         ax.axhline(
             20.0 * target["periods_mean"],
@@ -212,7 +222,9 @@ def _report(results, walls, plots, machine) -> list[str]:
         "(best of 2, or one run where it takes 5 s or more). Complete rows: every rover drives "
         "its ten laps to its own end (one run); their rate of periods counts the periods the "
         "runs drove, and the runs of a chunk last until its slowest is done (the share of a "
-        "row's chunk-periods that its runs drove: `driven`). A ten-lap "
+        "row's chunk-periods that its runs drove: `driven`; a single run is also run on "
+        "the idle device, as `sweep` pads the runs to a multiple of the devices, and counted "
+        "once). A ten-lap "
         "experiment is 2,423 periods at the desired speed, but the learner's take longer "
         "(the mean and the longest below), so a per-period rate over 2,423 is an upper bound "
         "on the experiment rate, not the rate. The `sweep` rows are "

@@ -51,8 +51,8 @@ def _batch(scenario, learner, steps):
     return go
 
 
-#: each row is one compilation of the loop (30-45 s on this project's hosts); the default
-#: configuration's 64-rover row is gone (stop 29): its sweep row runs chunks of 64
+#: per-period rows (one vmapped batch on one device, ``steps`` periods): each is one
+#: compilation of the loop (5-10 s at stop 48's `make bench`)
 CONFIGS = {
     "default": (LearnerConfig, (1,)),
     "paper": (LearnerConfig.paper, (1, 64)),
@@ -66,11 +66,13 @@ SHARDED: dict[str, tuple[int, ...]] = {}
 #: these sizes: none by default since the complete rows below run the same program to the
 #: end (each row here is one more compilation, 25-30 s)
 SWEPT: dict[str, tuple[int, ...]] = {}
-#: configurations run as complete ten-lap experiments through ``sweep``, at these sizes: 16
-#: and 2 chunks per device (the paper configuration's 1,024 took 119 s in a slow hour, the
-#: default configuration's would take some 8 minutes); more chunks run one after another at
-#: the same rate
-COMPLETE = {"paper": (512,), "default": (64,)}
+#: configurations run as complete ten-lap experiments through ``sweep``, at these sizes:
+#: the paper configuration from one rover to 1,024 (32 chunks of 32, 16 per device: 127 s
+#: in a slow hour, 8.03 experiments/s against 8.59 at 512 in the same run, so 512 is not
+#: run as well), the default configuration, whose period costs some six times as much, at
+#: 64 (its 1,024 would take some 10 minutes). Sizes below two chunks per device run one
+#: smaller chunk per device, each one more compilation (8-20 s)
+COMPLETE = {"paper": (1, 8, 64, 1024), "default": (64,)}
 #: rovers per chunk: 32 ran the paper configuration's 1,024-rover sweep 1.06x as fast as 64
 #: (medians of six alternated timings in one process; 128: 0.99x, 256: 0.97x of 64; in a
 #: second such run 16: 0.95x and 8: 0.75x of 32), the default configuration's 1.03x; and
@@ -114,12 +116,14 @@ def _compiled(mode, name, scenario, learner, batch, steps, devices):
     arguments, and its row label: ``mode`` ``"vmap"`` (one vmapped batch), ``"sharded"``
     (that batch split over the devices), ``"sweep"`` (:func:`compile_sweep`) or
     ``"complete"`` (ten laps through it, every run to its end)."""
+    # a device's share smaller than a chunk runs as one smaller chunk
+    chunks = f"over {devices} device(s) in chunks of {min(CHUNK, -(-batch // devices))}"
     if mode == "sweep":
         go = compile_sweep([scenario], [learner], range(batch), 100, steps=steps, chunk=CHUNK)
-        return go, f"{name}, sweep over {devices} device(s) in chunks of {CHUNK}"
+        return go, f"{name}, sweep {chunks}"
     if mode == "complete":  # ten laps each, to each run's end; the call gives each run's T_f
         go = compile_sweep([scenario], [learner], range(batch), 10, chunk=CHUNK)
-        label = f"{name}, complete ten laps, sweep over {devices} device(s) in chunks of {CHUNK}"
+        label = f"{name}, complete ten laps, sweep {chunks}"
         return (lambda: go().metrics.sim_time_s.ravel()), label
     keys = jax.random.split(jax.random.key(0), batch)
     if mode == "sharded":
