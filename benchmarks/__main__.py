@@ -73,6 +73,33 @@ def _round_medians(lat) -> list[str]:
     return [f"Medians of the rounds [ms]: {'; '.join(parts)}.", ""] if parts else []
 
 
+def _throughput_verdict(thr) -> list[str]:
+    """The best complete-experiment rate on the CPU (issue 6's target is for its cores) and,
+    where the run had one, on the GPU; or why there is none."""
+    cpu = [r for r in thr if r.get("platform", "cpu") == "cpu"]
+    gpu = [r for r in thr if r.get("platform", "cpu") != "cpu"]
+    done = [r for r in cpu if r.get("complete")]
+    if done:
+        best = max(done, key=lambda r: r["experiments_per_s"])
+        verdict = (
+            f"Best: {best['experiments_per_s']:.2f} complete ten-lap experiments/s "
+            f"({best['config']}, {best['batch']} rovers; target: 20, "
+            f"{'met' if best['experiments_per_s'] >= 20 else 'not met'})."
+        )
+    else:
+        verdict = "No complete ten-lap rows in this run, so no experiment rate (target: 20)."
+    gpu_done = [r for r in gpu if r.get("complete")]
+    if gpu_done:
+        best = max(gpu_done, key=lambda r: r["experiments_per_s"])
+        verdict += (
+            f" On the GPU: {best['experiments_per_s']:.2f} complete ten-lap experiments/s "
+            f"({best['config']}, {best['batch']} rovers)."
+        )
+    elif not gpu:
+        verdict += " JAX saw no GPU here (`jax.devices('gpu')`), so no GPU rows."
+    return [f"{verdict} What bounds the CPU's rate: `docs/learner.md` section 12."]
+
+
 def _plots(latency, throughput, out_dir: Path) -> list[str]:
     import matplotlib
 
@@ -96,21 +123,26 @@ def _plots(latency, throughput, out_dir: Path) -> list[str]:
     figure.savefig(out_dir / "latency_vs_population.png", dpi=110, bbox_inches="tight")
     names.append("latency_vs_population.png")
     figure, ax = plt.subplots(figsize=(6, 3.5))
+
     # per learner configuration, a solid line through its per-period rows (a row's label is
     # the configuration, then how the batch ran) and a dashed one through its complete
     # ten-lap experiments (stars: their periods actually driven per second); squares: the
     # per-period rows through ``sweep``
-    for config in dict.fromkeys(r["config"].split(",")[0] for r in throughput):
+    # (results written before stop 49 name no platform: the CPU's)
+    def group(r):
+        return r["config"].split(",")[0], r.get("platform", "cpu")
+
+    for config, platform in dict.fromkeys(map(group, throughput)):
         rows = sorted(
-            (r for r in throughput if r["config"].split(",")[0] == config),
-            key=lambda r: r["batch"],
+            (r for r in throughput if group(r) == (config, platform)), key=lambda r: r["batch"]
         )
         per_period = [r for r in rows if not r.get("complete")]
         (line,) = ax.plot(
             [r["batch"] for r in per_period],
             [r["rover_steps_per_s"] for r in per_period],
             "-",
-            label=f"learner, {config} configuration",
+            label=f"learner, {config} configuration"
+            + ("" if platform == "cpu" else f", {platform}"),
         )
         complete = [r for r in rows if r.get("complete")]
         ax.plot(
@@ -127,7 +159,11 @@ def _plots(latency, throughput, out_dir: Path) -> list[str]:
     if any(r.get("complete") for r in throughput):
         ax.plot([], [], "k*--", label="complete ten-lap experiments (sweep)")
     # the experiment's length from the largest batch of complete paper-configuration runs
-    paper_complete = [r for r in throughput if r.get("complete") and "paper" in r["config"]]
+    paper_complete = [
+        r
+        for r in throughput
+        if r.get("complete") and "paper" in r["config"] and r.get("platform", "cpu") == "cpu"
+    ]
     target = max(paper_complete, key=lambda r: r["batch"], default=None)
     if target is not None:
         ax.axhline(
@@ -142,7 +178,8 @@ def _plots(latency, throughput, out_dir: Path) -> list[str]:
         yscale="log",
         xlabel="batch size (rovers)",
         ylabel="rover control periods / s",
-        title="Batch throughput (all cores)",
+        title="Batch throughput (all cores"
+        + (", and the GPU)" if any(group(r)[1] != "cpu" for r in throughput) else ")"),
     )
     figure.savefig(out_dir / "throughput_vs_batch.png", dpi=110, bbox_inches="tight")
     names.append("throughput_vs_batch.png")
@@ -230,7 +267,9 @@ def _report(results, walls, plots, machine) -> list[str]:
         "on the experiment rate, not the rate. The `sweep` rows are "
         "`terralearn.experiment.batch.sweep` (what `terralearn sweep` runs): the batch split "
         "over the devices and each device's share run in chunks of vmapped rovers, one chunk "
-        "after another.",
+        "after another. Where JAX has a GPU (a CUDA or ROCm build of jaxlib), every row runs "
+        "again on it, each device's share as one chunk (rows naming the GPU; their best is "
+        "given apart, since the target is the CPU's cores').",
         "",
         "| learner configuration | rovers | compile [s] | wall [s] | rover-periods / s "
         "| periods per experiment, mean (longest) | 10-lap experiments / s |",
@@ -249,19 +288,8 @@ def _report(results, walls, plots, machine) -> list[str]:
             f"| {r['config']} | {r['batch']} | {r['compile_s']:.1f} | {r['wall_s']:.3f} | "
             f"{r['rover_steps_per_s']:.0f} | {periods} | {rate} |"
         )
-    done = [r for r in thr if r.get("complete")]
-    if done:
-        best = max(done, key=lambda r: r["experiments_per_s"])
-        verdict = (
-            f"Best: {best['experiments_per_s']:.2f} complete ten-lap experiments/s "
-            f"({best['config']}, {best['batch']} rovers; target: 20, "
-            f"{'met' if best['experiments_per_s'] >= 20 else 'not met'})."
-        )
-    else:
-        verdict = "No complete ten-lap rows in this run, so no experiment rate (target: 20)."
+    lines += ["", *_throughput_verdict(thr)]
     lines += [
-        "",
-        f"{verdict} No GPU on this machine. What bounds it: `docs/learner.md` section 12.",
         "",
         "## 3. Identification against established libraries",
         "",
@@ -336,10 +364,13 @@ def main(argv=None):
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [None]
     results, walls = {}, {}
     begin = time.perf_counter()
-    # throughput: one host device per core, so that the batch can be sharded
+    # throughput: one host device per core, so that the batch can be sharded, and a GPU
+    # where JAX has one; the other parts measure the CPU (a rover's one core, and the
+    # peers' CPU libraries) even where JAX would otherwise put their arrays on a GPU
     flags = env.get("XLA_FLAGS", "")
     flag = f"--xla_force_host_platform_device_count={len(cores)}"
     sharded = dict(env, XLA_FLAGS=f"{flags} {flag}".strip())
+    env["JAX_PLATFORMS"] = "cpu"
     # the one-core latency part (the rover's case) alone, then the parts that use every
     # core. (Beside a second step loop pinned to the other core, the paper's step took
     # 1.6-1.7 ms against 0.92-0.96 ms alone, stop 28, AMD EPYC host: the two cores of this

@@ -19,6 +19,10 @@ that many devices; the rows named ``... sharded`` then split the batch over them
 the loop of one device's shard on one thread, so this is how the batch uses both cores), and
 the rows named ``... sweep`` run :func:`~terralearn.experiment.batch.sweep`: split the same
 way, each device's share in chunks of ``CHUNK`` vmapped rovers.
+
+Where this JAX has a GPU (:func:`platforms`: a CUDA or ROCm build of jaxlib on a machine
+with the card), every row runs again on the GPU, each device's share vmapped as one chunk
+(:func:`chunk_for`); each row names its platform.
 """
 
 from __future__ import annotations
@@ -100,36 +104,62 @@ def chunk_efficiency(periods, devices: int, chunk: int) -> float:
     return float(periods.sum() / ran)
 
 
-def _sharded_keys(keys):
-    """``keys`` split over every device along the batch axis."""
+def _sharded_keys(keys, devices):
+    """``keys`` split over ``devices`` along the batch axis."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-    mesh = Mesh(jax.devices(), ("rovers",))
+    mesh = Mesh(np.asarray(devices), ("rovers",))
     data = jax.device_put(
         jax.random.key_data(keys), NamedSharding(mesh, PartitionSpec("rovers", None))
     )
     return jax.random.wrap_key_data(data)
 
 
+def platforms() -> list[str]:
+    """The platforms to time: the CPU, and a GPU where this JAX has one (a CUDA or ROCm
+    build of jaxlib on a machine with the card)."""
+    found = ["cpu"]
+    try:
+        jax.devices("gpu")
+    except RuntimeError:  # no such backend, or it failed to start
+        return found
+    return found + ["gpu"]
+
+
+def chunk_for(platform: str, batch: int, devices: int) -> int:
+    """Rovers vmapped together: :data:`CHUNK` on the CPU (at most a device's share); on a
+    GPU each device's whole share, which is what fills the card."""
+    share = -(-batch // devices)
+    return min(CHUNK, share) if platform == "cpu" else share
+
+
 def _compiled(mode, name, scenario, learner, batch, steps, devices):
-    """The compiled batch of ``batch`` rovers for ``steps`` periods as a blocking call of no
-    arguments, and its row label: ``mode`` ``"vmap"`` (one vmapped batch), ``"sharded"``
-    (that batch split over the devices), ``"sweep"`` (:func:`compile_sweep`) or
-    ``"complete"`` (ten laps through it, every run to its end)."""
-    # a device's share smaller than a chunk runs as one smaller chunk
-    chunks = f"over {devices} device(s) in chunks of {min(CHUNK, -(-batch // devices))}"
+    """The compiled batch of ``batch`` rovers for ``steps`` periods on ``devices`` (one
+    platform's) as a blocking call of no arguments, and its row label: ``mode`` ``"vmap"``
+    (one vmapped batch on the first device), ``"sharded"`` (that batch split over the
+    devices), ``"sweep"`` (:func:`compile_sweep`) or ``"complete"`` (ten laps through it,
+    every run to its end)."""
+    platform = devices[0].platform
+    n = len(devices)
+    chunk = chunk_for(platform, batch, n)
+    chunks = f"over {n} {platform} device(s) in chunks of {chunk}"
     if mode == "sweep":
-        go = compile_sweep([scenario], [learner], range(batch), 100, steps=steps, chunk=CHUNK)
+        go = compile_sweep(
+            [scenario], [learner], range(batch), 100, steps=steps, chunk=chunk, devices=devices
+        )
         return go, f"{name}, sweep {chunks}"
     if mode == "complete":  # ten laps each, to each run's end; the call gives each run's T_f
-        go = compile_sweep([scenario], [learner], range(batch), 10, chunk=CHUNK)
+        go = compile_sweep([scenario], [learner], range(batch), 10, chunk=chunk, devices=devices)
         label = f"{name}, complete ten laps, sweep {chunks}"
         return (lambda: go().metrics.sim_time_s.ravel()), label
     keys = jax.random.split(jax.random.key(0), batch)
     if mode == "sharded":
-        keys = _sharded_keys(keys)
+        keys = _sharded_keys(keys, devices)
+        label = f"{name}, sharded over {n} {platform} devices"
+    else:
+        keys = jax.device_put(keys, devices[0])
+        label = name if platform == "cpu" else f"{name}, one {platform} device"
     compiled = _batch(scenario, learner, steps).lower(keys).compile()
-    label = f"{name}, sharded over {devices} devices" if mode == "sharded" else name
     return (lambda: jax.block_until_ready(compiled(keys))), label
 
 
@@ -142,29 +172,33 @@ def run(
     on the machine)."""
     scenario = Scenario.paper()
     per_experiment = ten_lap_steps(scenario)
-    devices = len(jax.devices())
     swept = {n: b for n, b in SWEPT.items() if n in configs} if swept is None else swept
-    runs = [(name, make, batches, "vmap") for name, (make, batches) in configs.items()]
-    if devices > 1:
-        runs += [
-            (name, configs[name][0], batches, "sharded")
-            for name, batches in SHARDED.items()
-            if name in configs
-        ]
-    runs += [(name, configs[name][0], batches, "sweep") for name, batches in swept.items()]
     complete = {n: b for n, b in COMPLETE.items() if n in configs} if complete is None else complete
+    runs = [(name, make, batches, "vmap") for name, (make, batches) in configs.items()]
+    runs += [
+        (name, configs[name][0], batches, "sharded")
+        for name, batches in SHARDED.items()
+        if name in configs
+    ]
+    runs += [(name, configs[name][0], batches, "sweep") for name, batches in swept.items()]
     runs += [(name, configs[name][0], batches, "complete") for name, batches in complete.items()]
     compiled = []
-    for name, make_config, batches, mode in runs:
-        learner = Learner.for_scenario(scenario, make_config())
-        for batch in batches:
-            start = time.perf_counter()
-            go, label = _compiled(mode, name, scenario, learner, batch, steps, devices)
-            compiled.append((go, label, batch, time.perf_counter() - start, mode))
+    for platform in platforms():  # every row on the CPU, then on a GPU where there is one
+        devices = jax.devices(platform)
+        for name, make_config, batches, mode in runs:
+            if mode == "sharded" and len(devices) == 1:
+                continue
+            learner = Learner.for_scenario(scenario, make_config())
+            for batch in batches:
+                start = time.perf_counter()
+                go, label = _compiled(mode, name, scenario, learner, batch, steps, devices)
+                compiled.append((go, label, batch, time.perf_counter() - start, mode, devices))
     while after is not None and not after.exists():
         time.sleep(0.5)
     rows = []
-    for go, label, batch, compile_s, mode in compiled:
+    for go, label, batch, compile_s, mode, devices in compiled:
+        # the devices the row ran on (a plain vmap: the first)
+        where = {"platform": devices[0].platform, "devices": 1 if mode == "vmap" else len(devices)}
         if mode == "complete":  # one run: every rover drives its ten laps
             start = time.perf_counter()
             sim_time = go()
@@ -180,9 +214,12 @@ def run(
                     "wall_s": wall,
                     "periods_mean": float(periods.mean()),
                     "periods_max": float(periods.max()),
-                    "chunk_efficiency": chunk_efficiency(periods, devices, CHUNK),
+                    "chunk_efficiency": chunk_efficiency(
+                        periods, len(devices), chunk_for(where["platform"], batch, len(devices))
+                    ),
                     "rover_steps_per_s": float(periods.sum()) / wall,
                     "experiments_per_s": batch / wall,
+                    **where,
                 }
             )
             continue
@@ -203,6 +240,7 @@ def run(
                 "rover_steps_per_s": batch * steps / wall,
                 # at the desired speed's 2,423 periods: an upper bound, not an experiment rate
                 "nominal_experiments_per_s": batch / (wall / steps * per_experiment),
+                **where,
             }
         )
     return rows

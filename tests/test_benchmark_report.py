@@ -57,3 +57,32 @@ def test_the_chunks_efficiency_counts_each_chunk_at_its_longest_run():
     # two devices of 3 (the last run repeated once), chunks of 2 then 1:
     # device 0 (1, 1)(4): 2 + 4, device 1 (2, 2)(2 repeated): 4 + 2; 10 driven of 12
     assert chunk_efficiency([1, 1, 4, 2, 2], 2, 2) == 10 / 12
+
+
+def test_gpu_rows_are_reported_apart_from_the_cores_target():
+    """A run that also timed a GPU gives the CPU's best against the target and the GPU's
+    best beside it; a run without GPU rows says that JAX saw none."""
+    assert any("JAX saw no GPU" in line for line in _throughput_section(RESULTS))
+    results = copy.deepcopy(RESULTS)
+    cpu_best = max(
+        (r for r in results["throughput"] if r.get("complete")),
+        key=lambda r: r["experiments_per_s"],
+    )
+    gpu = dict(cpu_best, platform="gpu", devices=1, config="paper, complete ten laps, on a gpu")
+    gpu["experiments_per_s"] = 10 * cpu_best["experiments_per_s"] + 25.0
+    gpu["wall_s"] = gpu["batch"] / gpu["experiments_per_s"]
+    results["throughput"].append(gpu)
+    section = _throughput_section(results)
+    verdict = next(line for line in section if line.startswith("Best: "))
+    # the CPU's rate decides the target even when the GPU's is far above 20
+    assert f"Best: {cpu_best['experiments_per_s']:.2f} complete" in verdict
+    assert ("not met" in verdict) == (cpu_best["experiments_per_s"] < 20)
+    assert f"On the GPU: {gpu['experiments_per_s']:.2f} complete" in verdict
+    assert "JAX saw no GPU" not in verdict
+
+
+def test_a_gpu_vmaps_each_devices_share_as_one_chunk():
+    from benchmarks.throughput import CHUNK, chunk_for
+
+    assert chunk_for("cpu", 1024, 2) == CHUNK and chunk_for("cpu", 8, 2) == 4
+    assert chunk_for("gpu", 1024, 1) == 1024 and chunk_for("gpu", 1025, 2) == 513
