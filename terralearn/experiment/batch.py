@@ -174,7 +174,8 @@ def compile_sweep(
         run = jax.jit(
             jax.shard_map(local, mesh=mesh, in_specs=(spec, spec), out_specs=spec, check_vma=False)
         )
-    else:
+    else:  # on the one device named (not JAX's default one, where that is another)
+        terrains, keys = (jax.device_put(x, devices[0]) for x in (terrains, keys))
         run = jax.jit(local)
     compiled = run.lower(terrains, keys).compile()
 
