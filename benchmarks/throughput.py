@@ -56,7 +56,7 @@ def _batch(scenario, learner, steps):
 
 
 #: per-period rows (one vmapped batch on one device, ``steps`` periods): each is one
-#: compilation of the loop (5-10 s at stop 48's `make bench`)
+#: compilation of the loop (5-13 s from a warm compilation cache, 25-35 s cold; stop 49)
 CONFIGS = {
     "default": (LearnerConfig, (1,)),
     "paper": (LearnerConfig.paper, (1, 64)),
@@ -71,11 +71,11 @@ SHARDED: dict[str, tuple[int, ...]] = {}
 #: end (each row here is one more compilation, 25-30 s)
 SWEPT: dict[str, tuple[int, ...]] = {}
 #: configurations run as complete ten-lap experiments through ``sweep``, at these sizes:
-#: the paper configuration from one rover to 1,024 (32 chunks of 32, 16 per device: 127 s
-#: in a slow hour, 8.03 experiments/s against 8.59 at 512 in the same run, so 512 is not
+#: the paper configuration from one rover to 1,024 (32 chunks of 32, 16 per device: 127-134
+#: s in a slow hour, 8.03 experiments/s against 8.59 at 512 in the same run, so 512 is not
 #: run as well), the default configuration, whose period costs some six times as much, at
 #: 64 (its 1,024 would take some 10 minutes). Sizes below two chunks per device run one
-#: smaller chunk per device, each one more compilation (8-20 s)
+#: smaller chunk per device, each one more compilation
 COMPLETE = {"paper": (1, 8, 64, 1024), "default": (64,)}
 #: rovers per chunk: 32 ran the paper configuration's 1,024-rover sweep 1.06x as fast as 64
 #: (medians of six alternated timings in one process; 128: 0.99x, 256: 0.97x of 64; in a
