@@ -55,11 +55,14 @@ def _batch(scenario, learner, steps):
     return go
 
 
-#: per-period rows (one vmapped batch on one device, ``steps`` periods): each is one
-#: compilation of the loop (5-13 s from a warm compilation cache, 25-35 s cold; stop 49)
+#: per-period rows (one vmapped batch on one device, ``steps`` periods), and the learner
+#: configurations the other rows may name: each row is one compilation of the loop (5-13 s
+#: from a warm compilation cache, 20-35 s cold; stop 49). The paper configuration's rows at
+#: 1 and 64 rovers are gone (stop 49): its complete rows below span the sizes, and with them
+#: a first `make bench` (cold cache, a slow hour) took 10 min 38 s
 CONFIGS = {
     "default": (LearnerConfig, (1,)),
-    "paper": (LearnerConfig.paper, (1, 64)),
+    "paper": (LearnerConfig.paper, ()),
 }
 #: configurations also run with the batch sharded over the host devices, at these sizes
 #: (none by default: the sweep's chunks below beat it, ``docs/learner.md`` section 12, and
@@ -71,12 +74,13 @@ SHARDED: dict[str, tuple[int, ...]] = {}
 #: end (each row here is one more compilation, 25-30 s)
 SWEPT: dict[str, tuple[int, ...]] = {}
 #: configurations run as complete ten-lap experiments through ``sweep``, at these sizes:
-#: the paper configuration from one rover to 1,024 (32 chunks of 32, 16 per device: 127-134
-#: s in a slow hour, 8.03 experiments/s against 8.59 at 512 in the same run, so 512 is not
-#: run as well), the default configuration, whose period costs some six times as much, at
-#: 64 (its 1,024 would take some 10 minutes). Sizes below two chunks per device run one
-#: smaller chunk per device, each one more compilation
-COMPLETE = {"paper": (1, 8, 64, 1024), "default": (64,)}
+#: the paper configuration at 1, 64 and 1,024 rovers (1,024: 32 chunks of 32, 16 per device,
+#: 121-134 s in a slow hour; 8.03 experiments/s against 8.59 at 512 in one run, so 512 is
+#: not run as well; 8 rovers, 4.04-5.77, is left out for the time of its compilation), the
+#: default configuration, whose period costs some six times as much, at 64 (its 1,024 would
+#: take some 10 minutes). Each size is one compilation (a sweep's program depends on its
+#: runs per device)
+COMPLETE = {"paper": (1, 64, 1024), "default": (64,)}
 #: rovers per chunk: 32 ran the paper configuration's 1,024-rover sweep 1.06x as fast as 64
 #: (medians of six alternated timings in one process; 128: 0.99x, 256: 0.97x of 64; in a
 #: second such run 16: 0.95x and 8: 0.75x of 32), the default configuration's 1.03x; and
