@@ -74,13 +74,14 @@ SHARDED: dict[str, tuple[int, ...]] = {}
 #: end (each row here is one more compilation, 25-30 s)
 SWEPT: dict[str, tuple[int, ...]] = {}
 #: configurations run as complete ten-lap experiments through ``sweep``, at these sizes:
-#: the paper configuration at 1, 64 and 1,024 rovers (1,024: 32 chunks of 32, 16 per device,
-#: 121-134 s in a slow hour; 8.03 experiments/s against 8.59 at 512 in one run, so 512 is
-#: not run as well; 8 rovers, 4.04-5.77, is left out for the time of its compilation), the
-#: default configuration, whose period costs some six times as much, at 64 (its 1,024 would
-#: take some 10 minutes). Each size is one compilation (a sweep's program depends on its
-#: runs per device)
-COMPLETE = {"paper": (1, 64, 1024), "default": (64,)}
+#: the paper configuration at 1, 64 and 512 rovers (512: 16 chunks of 32, 8 per device), the
+#: default configuration, whose period costs some six times as much, at 64. Each size is one
+#: compilation (a sweep's program depends on its runs per device). 1,024 rovers run at 512's
+#: rate (8.03 against 8.59 experiments/s in one run; 8.43-9.35 in others) and took 109-134 s
+#: of the part's time: with that row a first `make bench` (a fresh clone, its compilation
+#: cache cold) took 602 s of parts in a slow hour of stop 49, over issue 6's 10 minutes. Add
+#: it here to measure it (``python -m benchmarks.throughput OUT.json``)
+COMPLETE = {"paper": (1, 64, 512), "default": (64,)}
 #: rovers per chunk: 32 ran the paper configuration's 1,024-rover sweep 1.06x as fast as 64
 #: (medians of six alternated timings in one process; 128: 0.99x, 256: 0.97x of 64; in a
 #: second such run 16: 0.95x and 8: 0.75x of 32), the default configuration's 1.03x; and
