@@ -73,11 +73,17 @@ def _round_medians(lat) -> list[str]:
     return [f"Medians of the rounds [ms]: {'; '.join(parts)}.", ""] if parts else []
 
 
+def _platform(row) -> str:
+    """The platform a throughput row ran on (rows written before stop 49 name none: the
+    CPU's)."""
+    return row.get("platform", "cpu")
+
+
 def _throughput_verdict(thr) -> list[str]:
     """The best complete-experiment rate on the CPU (issue 6's target is for its cores) and,
     where the run had one, on the GPU; or why there is none."""
-    cpu = [r for r in thr if r.get("platform", "cpu") == "cpu"]
-    gpu = [r for r in thr if r.get("platform", "cpu") != "cpu"]
+    cpu = [r for r in thr if _platform(r) == "cpu"]
+    gpu = [r for r in thr if _platform(r) != "cpu"]
     done = [r for r in cpu if r.get("complete")]
     if done:
         best = max(done, key=lambda r: r["experiments_per_s"])
@@ -128,9 +134,8 @@ def _plots(latency, throughput, out_dir: Path) -> list[str]:
     # the configuration, then how the batch ran) and a dashed one through its complete
     # ten-lap experiments (stars: their periods actually driven per second); squares: the
     # per-period rows through ``sweep``
-    # (results written before stop 49 name no platform: the CPU's)
     def group(r):
-        return r["config"].split(",")[0], r.get("platform", "cpu")
+        return r["config"].split(",")[0], _platform(r)
 
     for config, platform in dict.fromkeys(map(group, throughput)):
         rows = sorted(
@@ -162,7 +167,7 @@ def _plots(latency, throughput, out_dir: Path) -> list[str]:
     paper_complete = [
         r
         for r in throughput
-        if r.get("complete") and "paper" in r["config"] and r.get("platform", "cpu") == "cpu"
+        if r.get("complete") and "paper" in r["config"] and _platform(r) == "cpu"
     ]
     target = max(paper_complete, key=lambda r: r["batch"], default=None)
     if target is not None:
