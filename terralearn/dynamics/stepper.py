@@ -125,6 +125,19 @@ def _friction(vehicle: Vehicle, rows, v_rim, mu, h) -> _Friction:
     return _Friction(H_inv, G, coupling, inv_diag, rim_term)
 
 
+def _distinct(tree):
+    """``tree``'s distinct leaves (a list, each array once however often the tree holds it)
+    and the function that rebuilds the tree from such a list."""
+    leaves, treedef = jax.tree.flatten(tree)
+    slot, arrays, pattern = {}, [], []
+    for leaf in leaves:
+        if id(leaf) not in slot:
+            slot[id(leaf)] = len(arrays)
+            arrays.append(leaf)
+        pattern.append(slot[id(leaf)])
+    return arrays, lambda given: jax.tree.unflatten(treedef, [given[i] for i in pattern])
+
+
 POSE_UPDATES = ("trapezoid", "euler")
 
 
@@ -163,26 +176,28 @@ class MoreauStepper(eqx.Module):
         4 x 4 algebra is expanded so that, vmapped over many rovers, XLA fuses it into
         vector kernels (``benchmarks/bench_stepper.py`` counts them per substep). The
         heading's ``(cos psi, sin psi)`` is carried from substep to substep by a rotation
-        through ``h omega`` (4th-order Taylor), so no trigonometric function runs inside
-        the loop. On a terrain whose ``is_uniform`` is true (a :class:`Terrain` without
-        patches) the terrain is sampled and the friction matrices formed once per period;
-        otherwise at every substep.
+        through ``h omega`` (4th-order Taylor), so no trigonometric function runs after the
+        first substep. On a terrain whose ``is_uniform`` is true (a :class:`Terrain` without
+        patches) the terrain is sampled and the friction matrices formed once per period, in
+        the first substep; otherwise at every substep.
         """
         vehicle = physics.vehicle
         h = dt / self.substeps
-        cos_phi, sin_phi = jnp.cos(action[0]), jnp.sin(action[0])
         a, b = vehicle.cg_to_rear, vehicle.cg_to_front
-        rows = [  # contact Jacobian in body coordinates (rear b1, rear b2, front w1, front w2)
-            (1.0, 0.0, 0.0),
-            (0.0, 1.0, -a),
-            (cos_phi, sin_phi, b * sin_phi),
-            (-sin_phi, cos_phi, b * cos_phi),
-        ]
         rim = vehicle.wheel_radius * action[1]
         v_rim = [rim, 0.0, rim, 0.0]
         m, inertia = vehicle.mass, vehicle.inertia
 
-        def friction_at(terrain):
+        def jacobian(steer):
+            cos_phi, sin_phi = steer
+            return [  # contact Jacobian in body coordinates (rear b1, rear b2, front w1, front w2)
+                (1.0, 0.0, 0.0),
+                (0.0, 1.0, -a),
+                (cos_phi, sin_phi, b * sin_phi),
+                (-sin_phi, cos_phi, b * cos_phi),
+            ]
+
+        def coefficients(terrain):
             # Coulomb coefficients bound the set-valued part, viscous ones form H (the same
             # where tied, the Appendix's Eq. 21)
             mu = [terrain.mu_w, terrain.mu_s, terrain.mu_w, terrain.mu_s]
@@ -190,23 +205,40 @@ class MoreauStepper(eqx.Module):
                 c_s, c_w = terrain.viscous()
             else:  # a user's sample with the Coulomb coefficients only
                 c_s, c_w = terrain.mu_s, terrain.mu_w
-            c = [c_w, c_s, c_w, c_s]
-            return mu, c, _friction(vehicle, rows, v_rim, c, h)
+            return mu, [c_w, c_s, c_w, c_s]
 
         trapezoid = self.pose_update == "trapezoid"
         uniform = bool(getattr(physics.terrain, "is_uniform", False))
-        if uniform:
+        if uniform:  # a uniform terrain's sample is its own parameters: nothing to compute
             terrain0 = physics.terrain.sample(state[:2], time)
-            mu0, c0, friction0 = friction_at(terrain0)
+            mu0, c0 = coefficients(terrain0)
 
-        def substep(s6, sigma, heading, index):
+        def period_constants():
+            # what stays fixed over the period and takes computing: the steering's (cos, sin)
+            # and, on uniform ground, the friction matrices. Formed in the first substep (a
+            # cond on the substep index), not before the loop, so that they are part of the
+            # loop's one compiled kernel (terralearn/_xla.py): before the loop, their few
+            # hundred scalar operations ran as some 45 kernels per call (docs/learner.md
+            # section 12, twenty-seventh round). The loop carries each distinct array once.
+            steer = (jnp.cos(action[0]), jnp.sin(action[0]))
+            return steer, (_friction(vehicle, jacobian(steer), v_rim, c0, h) if uniform else None)
+
+        layout = {}  # how the constants' tree is rebuilt from its distinct arrays
+
+        def distinct_constants():  # the same layout at each trace
+            arrays, layout["rebuild"] = _distinct(period_constants())
+            return arrays
+
+        def substep(s6, sigma, heading, index, steer, fr):
             x, y, vx, vy, psi, omega = s6
             c, s = heading
+            rows = jacobian(steer)
             if uniform:
-                terrain, mu, visc, fr = terrain0, mu0, c0, friction0
+                terrain, mu, visc = terrain0, mu0, c0
             else:
                 terrain = physics.terrain.sample(jnp.stack([x, y]), time + index * h)
-                mu, visc, fr = friction_at(terrain)
+                mu, visc = coefficients(terrain)
+                fr = _friction(vehicle, rows, v_rim, visc, h)
             loads = normal_loads(vehicle, terrain, physics.gravity, psi, sin_psi=s)
             normal = [loads[0], loads[0], loads[1], loads[1]]
             bound = [mu[i] * normal[i] for i in range(4)]
@@ -241,16 +273,25 @@ class MoreauStepper(eqx.Module):
             return new_state, sigma, slip, slipping, force, heading
 
         def body(carry, index):
-            s6, sigma, count, heading, _, _ = carry
-            s6, sigma, slip, slipping, force, heading = substep(s6, sigma, heading, index)
+            s6, sigma, count, heading, _, _, constants = carry
+            constants, heading = jax.lax.cond(
+                index == 0,
+                lambda _: (distinct_constants(), (jnp.cos(state[4]), jnp.sin(state[4]))),
+                lambda c: c,
+                (constants, heading),
+            )
+            steer, fr = layout["rebuild"](constants)
+            s6, sigma, slip, slipping, force, heading = substep(
+                s6, sigma, heading, index, steer, fr
+            )
             count = [count[i] + slipping[i] for i in range(4)]
-            return (s6, sigma, count, heading, slip, force), None
+            return (s6, sigma, count, heading, slip, force, constants), None
 
         zero = jnp.zeros((), dtype=state.dtype)
         start = tuple(state[i] for i in range(6))
-        heading = (jnp.cos(state[4]), jnp.sin(state[4]))
-        carry = (start, [zero] * 4, [zero] * 4, heading, [zero] * 4, [zero] * 4)
-        (final, _, count, _, slip, force), _ = jax.lax.scan(
+        constants = [jnp.zeros(a.shape, a.dtype) for a in jax.eval_shape(distinct_constants)]
+        carry = (start, [zero] * 4, [zero] * 4, (zero, zero), [zero] * 4, [zero] * 4, constants)
+        (final, _, count, _, slip, force, _), _ = jax.lax.scan(
             body, carry, jnp.arange(self.substeps, dtype=state.dtype)
         )
         count = jnp.stack(count)
