@@ -3,6 +3,7 @@ kernel, set at import, and left to the user where they set it themselves or JAX 
 started already."""
 
 import os
+import re
 import subprocess
 import sys
 
@@ -62,6 +63,31 @@ def test_the_stepper_loop_is_one_kernel_in_this_process():
     assert _xla.threshold() == _xla.SMALL_LOOP_BYTES
     assert "xla_cpu_use_fusion_emitters" in os.environ["XLA_FLAGS"]
     assert 'xla_cpu_small_call="true"' in _stepper_text()
+
+
+def test_the_periods_setup_runs_inside_the_loops_kernel():
+    """The friction matrices (a 3 x 3 inverse and the Delassus rows: divisions) and the
+    steering's and heading's cos and sin are formed in the first substep, so the program's
+    top level, outside the loop's one kernel, holds neither a division nor a trigonometric
+    function: before stop 50 they ran there as some 45 kernels per call (``docs/learner.md``
+    section 12, twenty-seventh round). The action is an argument here, as in the closed loop,
+    so that nothing of the setup folds to a constant."""
+    scenario = Scenario.paper()
+    stepper = MoreauStepper()
+
+    def period(state, action):
+        return stepper.step(scenario.physics, state, action, jnp.float32(0.0), scenario.dt)
+
+    state = jnp.asarray([0.0, 0.0, 0.1, 0.0, 0.3, 0.0])
+    text = jax.jit(period).lower(state, jnp.asarray([0.1, 0.8])).compile().as_text()
+    computations = dict(re.findall(r"\n(?:ENTRY )?%?([\w.\-]+) [^\n]*\{\n(.*?)\n\}", text, re.S))
+    entry = re.search(r"\nENTRY %?([\w.\-]+)", text).group(1)
+    # the top level's kernels: its fusions' computations (the loop is a call, not a fusion)
+    fused = re.findall(r"= [^\n]* fusion\([^\n]*calls=%?([\w.\-]+)", computations[entry])
+    assert fused and 'xla_cpu_small_call="true"' in text
+    top = computations[entry] + "".join(computations[name] for name in fused)
+    for op in (" sine(", " cosine(", " divide("):
+        assert op not in top, op
 
 
 def _run(code, flags):
