@@ -44,15 +44,17 @@ def test_the_threshold_is_read_back_from_the_flags():
 
 
 def _stepper_text():
+    """One control period's compiled program; the action is an argument, as in the closed
+    loop, so that nothing of the period's setup folds to a constant."""
     scenario = Scenario.paper()
     stepper = MoreauStepper()
     state = jnp.asarray([0.0, 0.0, 0.1, 0.0, 0.3, 0.0])
     action = jnp.asarray([0.1, 0.8])
 
-    def period(state):
+    def period(state, action):
         return stepper.step(scenario.physics, state, action, jnp.float32(0.0), scenario.dt)
 
-    return jax.jit(period).lower(state).compile().as_text()
+    return jax.jit(period).lower(state, action).compile().as_text()
 
 
 def test_the_stepper_loop_is_one_kernel_in_this_process():
@@ -70,16 +72,8 @@ def test_the_periods_setup_runs_inside_the_loops_kernel():
     steering's and heading's cos and sin are formed in the first substep, so the program's
     top level, outside the loop's one kernel, holds neither a division nor a trigonometric
     function: before stop 50 they ran there as some 45 kernels per call (``docs/learner.md``
-    section 12, twenty-seventh round). The action is an argument here, as in the closed loop,
-    so that nothing of the setup folds to a constant."""
-    scenario = Scenario.paper()
-    stepper = MoreauStepper()
-
-    def period(state, action):
-        return stepper.step(scenario.physics, state, action, jnp.float32(0.0), scenario.dt)
-
-    state = jnp.asarray([0.0, 0.0, 0.1, 0.0, 0.3, 0.0])
-    text = jax.jit(period).lower(state, jnp.asarray([0.1, 0.8])).compile().as_text()
+    section 12, twenty-seventh round)."""
+    text = _stepper_text()
     computations = dict(re.findall(r"\n(?:ENTRY )?%?([\w.\-]+) [^\n]*\{\n(.*?)\n\}", text, re.S))
     entry = re.search(r"\nENTRY %?([\w.\-]+)", text).group(1)
     # the top level's kernels: its fusions' computations (the loop is a call, not a fusion)
