@@ -10,23 +10,26 @@ Two kinds of rows, compile time apart:
   second is ``B`` over the wall time. A ten-lap experiment on the paper scenario is
   ``10 L / (V_d dt)`` = 2,423 periods at the desired speed, but the learner's runs take
   longer (the paper configuration's about 3,300 periods: its policy drives slower than
-  ``V_d``), and the runs of one chunk last until the chunk's slowest is done, so a rate of
-  periods divided by 2,423 (what this benchmark reported until 2026-12-24) overstates it.
+  ``V_d``), and a device runs until its last run is done (until stop 51, in chunks each
+  lasting until its slowest run was done), so a rate of periods divided by 2,423 (what this
+  benchmark reported until 2026-12-24) overstates it.
 
 Measured on the cores this process may use. ``python -m benchmarks`` starts this part with
 ``--xla_force_host_platform_device_count`` set to that number of cores, so that the CPU shows as
 that many devices; the rows named ``... sharded`` then split the batch over them (XLA runs
 the loop of one device's shard on one thread, so this is how the batch uses both cores), and
 the rows named ``... sweep`` run :func:`~terralearn.experiment.batch.sweep`: split the same
-way, each device's share in chunks of ``CHUNK`` vmapped rovers.
+way, each device's share queued through ``CHUNK`` slots of vmapped rovers (a slot whose run
+ends takes the next run).
 
 Where this JAX has a GPU (:func:`platforms`: a CUDA or ROCm build of jaxlib on a machine
-with the card), every row runs again on the GPU, each device's share vmapped as one chunk
-(:func:`chunk_for`); each row names its platform.
+with the card), every row runs again on the GPU, each device's share in as many slots as it
+has runs (:func:`chunk_for`); each row names its platform.
 """
 
 from __future__ import annotations
 
+import heapq
 import time
 from pathlib import Path
 
@@ -69,12 +72,12 @@ CONFIGS = {
 #: each row is one more compilation of the loop, 35-45 s)
 SHARDED: dict[str, tuple[int, ...]] = {}
 #: configurations also run through ``terralearn.experiment.batch.sweep`` (split over the
-#: host devices, each device's share in chunks of ``CHUNK`` rovers) for ``steps`` periods, at
+#: host devices, each device's share through ``CHUNK`` slots) for ``steps`` periods, at
 #: these sizes: none by default since the complete rows below run the same program to the
 #: end (each row here is one more compilation, 25-30 s)
 SWEPT: dict[str, tuple[int, ...]] = {}
 #: configurations run as complete ten-lap experiments through ``sweep``, at these sizes:
-#: the paper configuration at 1, 64 and 512 rovers (512: 16 chunks of 32, 8 per device), the
+#: the paper configuration at 1, 64 and 512 rovers (512: 256 per device through 32 slots), the
 #: default configuration, whose period costs some six times as much, at 64. Each size is one
 #: compilation (a sweep's program depends on its runs per device). 1,024 rovers run at 512's
 #: rate (8.03 against 8.59 experiments/s in one run; 8.43-9.35 in others) and took 109-134 s
@@ -91,18 +94,28 @@ COMPLETE = {"paper": (1, 64, 512), "default": (64,)}
 CHUNK = 32
 
 
-def chunk_efficiency(periods, devices: int, chunk: int) -> float:
-    """The share of the periods a sweep's chunks ran that its runs drove: ``periods`` (each
+def chunk_efficiency(periods, devices: int, chunk: int, schedule: str = "queue") -> float:
+    """The share of the slot-periods a sweep ran that its runs drove: ``periods`` (each
     run's, in run order) split as :func:`~terralearn.experiment.batch.compile_sweep` splits
     the runs (each device a contiguous share, the last run repeated up to a multiple of the
-    devices; each share in consecutive chunks of ``chunk``, the rest as one smaller chunk),
-    where a chunk runs as long as its longest run."""
+    devices). ``schedule="queue"``: each share through ``chunk`` slots (at most the share),
+    each run taken in order by the slot that frees first (the lowest slot on a tie), the
+    device running until its last run ends. ``"chunks"``: each share in consecutive chunks
+    of ``chunk``, the rest as one smaller chunk, a chunk running as long as its longest run."""
     periods = np.asarray(periods, float)
     total = periods.size
     per_device = -(-total // devices)
     padded = periods[np.minimum(np.arange(per_device * devices), total - 1)]
     ran = 0.0
     for share in padded.reshape(devices, per_device):
+        if schedule == "queue":
+            slots = [(0.0, s) for s in range(min(chunk, per_device))]
+            heapq.heapify(slots)
+            for length in share:
+                free, s = heapq.heappop(slots)
+                heapq.heappush(slots, (free + length, s))
+            ran += max(free for free, _ in slots) * len(slots)
+            continue
         for start in range(0, per_device, chunk):
             block = share[start : start + chunk]
             ran += block.max() * block.size
@@ -147,7 +160,7 @@ def _compiled(mode, name, scenario, learner, batch, steps, devices):
     platform = devices[0].platform
     n = len(devices)
     chunk = chunk_for(platform, batch, n)
-    chunks = f"over {n} {platform} device(s) in chunks of {chunk}"
+    chunks = f"over {n} {platform} device(s), a queue through {chunk} slots each"
     if mode == "sweep":
         go = compile_sweep(
             [scenario], [learner], range(batch), 100, steps=steps, chunk=chunk, devices=devices

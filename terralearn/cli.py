@@ -208,7 +208,12 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument(
         "--warm-evidence", action="store_true", help="--warm-start: carry the saved evidence too"
     )
-    sw.add_argument("--chunk", type=_integer, default=32, help="runs vmapped together (32)")
+    sw.add_argument(
+        "--chunk",
+        type=_integer,
+        default=32,
+        help="runs driven side by side on each device, a slot whose run ends taking the next (32)",
+    )
     sw.add_argument("--cores", type=_integer, help="CPU cores to use (default: all usable)")
     sw.add_argument("--out", metavar="FILE.parquet", help="write one row per run here")
     sw.add_argument("--force", action="store_true", help="replace an existing --out")
@@ -818,7 +823,7 @@ def _print_sweep(info, terrains, rows, out) -> None:
         + f" {info['terrains']} terrain(s) x "
         + (f"{len(info['settings'])} setting(s) x " if len(info["settings"]) > 1 else "")
         + f"{len(info['seeds'])} seed(s) x {info['laps']} lap(s), {info['devices']} device(s), "
-        f"chunks of {info['chunk']}; after compilation: {walls}"
+        f"{info['chunk']} slots per device; after compilation: {walls}"
     )
     if info["warm_start"] is not None:
         carried = "model, gains and evidence" if info["warm_evidence"] else "model and gains"

@@ -49,14 +49,30 @@ def test_without_complete_rows_it_reports_no_experiment_rate():
 def test_the_chunks_efficiency_counts_each_chunk_at_its_longest_run():
     from benchmarks.throughput import chunk_efficiency
 
+    def chunks(*args):
+        return chunk_efficiency(*args, schedule="chunks")
+
     # one device, chunks of 2: (1, 2) runs 2 periods twice, (3, 4) 4 twice: 10 of 12 driven
-    assert chunk_efficiency([1, 2, 3, 4], 1, 2) == 10 / 12
+    assert chunks([1, 2, 3, 4], 1, 2) == 10 / 12
     # equal runs waste nothing, however chunked; a run repeated to fill the devices does
-    assert chunk_efficiency([5] * 6, 2, 2) == 1.0 == chunk_efficiency([5] * 6, 1, 4)
-    assert chunk_efficiency([5] * 7, 2, 3) == 7 / 8
+    assert chunks([5] * 6, 2, 2) == 1.0 == chunks([5] * 6, 1, 4)
+    assert chunks([5] * 7, 2, 3) == 7 / 8
     # two devices of 3 (the last run repeated once), chunks of 2 then 1:
     # device 0 (1, 1)(4): 2 + 4, device 1 (2, 2)(2 repeated): 4 + 2; 10 driven of 12
-    assert chunk_efficiency([1, 1, 4, 2, 2], 2, 2) == 10 / 12
+    assert chunks([1, 1, 4, 2, 2], 2, 2) == 10 / 12
+
+
+def test_the_queue_efficiency_counts_the_slots_until_the_last_run_ends():
+    from benchmarks.throughput import chunk_efficiency
+
+    # two slots: the long run in one, the four short ones after each other in the other,
+    # both done at 4: nothing wasted, where chunks of 2 run (4, 1)(1, 1)(1): 8 of 11
+    assert chunk_efficiency([4, 1, 1, 1, 1], 1, 2) == 1.0
+    assert chunk_efficiency([4, 1, 1, 1, 1], 1, 2, schedule="chunks") == 8 / 11
+    # (1, 2) start; 3 takes the slot free at 1 (to 4), 4 the one free at 2 (to 6): 10 of 12
+    assert chunk_efficiency([1, 2, 3, 4], 1, 2) == 10 / 12
+    # a share smaller than the slots runs in as many slots as it has runs
+    assert chunk_efficiency([3, 5], 1, 32) == 8 / 10
 
 
 def test_gpu_rows_are_reported_apart_from_the_cores_target():

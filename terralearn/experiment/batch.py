@@ -9,16 +9,19 @@
   time step, the track, the sizes), so nothing that must be static is traced.
 * **Runs are split over the devices** (:func:`jax.shard_map`, one shard per device; on the
   CPU every core can show as a device, see :func:`use_cpu_cores`).
-* **Within a device, in chunks** (``jax.lax.map`` with ``batch_size``): each chunk is a vmap
-  of ``chunk`` runs, and the chunks run one after another. On the CPU a vmap of a few
-  hundred runs was measured faster per run than one of thousands, likely the stepper's
-  kernels outgrowing the cache (``docs/learner.md`` section 12; 1.0-1.3x against one vmap
-  of 1,024 runs); and a chunk stops when its own runs reach their laps, not when the
-  slowest run of the batch does.
+* **Within a device, a queue through ``chunk`` slots** (the default ``schedule="queue"``):
+  ``chunk`` runs drive side by side (a vmap of their control periods), and a slot whose
+  run has reached its laps (or its step budget) takes the device's next run at once, so a
+  slot never waits for a slower run (the paper configuration's ten-lap runs last 2,900 to
+  4,200 periods). On the CPU a vmap of a few hundred runs was measured faster per run than
+  one of thousands, likely the stepper's kernels outgrowing the cache (``docs/learner.md``
+  section 12; 1.0-1.3x against one vmap of 1,024 runs). ``schedule="chunks"`` runs the
+  device's runs in consecutive chunks of ``chunk`` instead (``jax.lax.map`` with
+  ``batch_size``), each chunk lasting as long as its slowest run, as until stop 51.
 
-A run's result is reduced on the device by ``summary`` before it leaves the map (by
-default the metrics and the final controller state, not the per-step trace), so a campaign
-of thousands of runs does not hold thousands of traces.
+A run's result is reduced on the device by ``summary`` as its run ends (by default the
+metrics and the final controller state, not the per-step trace), so a campaign of thousands
+of runs holds a trace per slot, not thousands of traces.
 """
 
 from __future__ import annotations
@@ -32,7 +35,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .run import RunResult, default_steps, simulate
+from .loop import loop_parts
+from .run import RunResult, default_steps, run_result, simulate
+
+#: how :func:`compile_sweep` runs a device's share of the runs
+SCHEDULES = ("queue", "chunks")
 
 
 def use_cpu_cores(cores: int | None = None) -> int:
@@ -108,6 +115,107 @@ def final_result(scenario, controller, result: RunResult) -> RunResult:
     return RunResult(trace=None, metrics=result.metrics, controller_state=result.controller_state)
 
 
+def _empty(struct, lead: tuple[int, ...]):
+    """Zeros of ``struct``'s shape and dtype with ``lead`` axes in front (a PRNG key's:
+    keys of zero data, of JAX's default implementation, which every key here derives from:
+    the runs' keys are wrapped with it)."""
+    if jnp.issubdtype(struct.dtype, jax.dtypes.prng_key):
+        data = jax.eval_shape(jax.random.key_data, struct)
+        keys = jax.random.wrap_key_data(jnp.zeros(lead + data.shape, data.dtype))
+        if keys.dtype != struct.dtype:
+            raise ValueError(f"sweep: a PRNG key of another implementation ({struct.dtype})")
+        return keys
+    return jnp.zeros(lead + struct.shape, struct.dtype)
+
+
+def _queue(terrains, keys, pick, laps, steps: int, summary, slots: int):
+    """Every run of ``terrains`` x ``keys`` (one each, in order) through ``slots`` runs side
+    by side: each slot drives one run's periods (``jax.vmap`` over the slots), and a slot
+    whose run has ended (its lap target reached, or ``steps`` periods) takes the next run of
+    the queue at once, so no slot waits for the slowest run of a chunk. A run's result is
+    ``summary(scenario, controller, result)`` (``None``: the whole :class:`RunResult`),
+    reduced from its slot's trace when it ends; ``pick(terrain)`` gives a run's scenario
+    and controller. Returns the results with a leading axis of the runs."""
+    runs = terrains.shape[0]
+    slots = min(slots, runs)
+
+    def parts(terrain):
+        scenario, controller = pick(terrain)
+        return scenario, controller, loop_parts(scenario, controller, laps, steps)
+
+    def start(terrain, key_data):
+        carry, noise = parts(terrain)[2].start(jax.random.wrap_key_data(key_data))
+        return carry, jax.random.key_data(noise)
+
+    def period(terrain, carry, index, noise):
+        index = jnp.minimum(index, steps - 1)  # a slot left idle at the end runs on
+        key = jax.random.wrap_key_data(noise[index])
+        return parts(terrain)[2].period(carry, index.astype(float), key)
+
+    def finish(terrain, trace, carry):
+        scenario, controller, _ = parts(terrain)
+        result = run_result(scenario, trace, carry.controller, carry.estimator)
+        return result if summary is None else summary(scenario, controller, result)
+
+    # the first slots' runs start together; a slot's later runs start in it alone
+    carry, noise = jax.vmap(start)(terrains[:slots], keys[:slots])
+    one_carry = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), carry)
+    record = jax.eval_shape(period, terrains[0], one_carry, jnp.int32(0), noise[0])[1]
+    trace = jax.tree.map(lambda x: _empty(x, (slots, steps)), record)
+    one_trace = jax.tree.map(lambda x: jax.ShapeDtypeStruct((steps,) + x.shape, x.dtype), record)
+    results = jax.eval_shape(finish, terrains[0], one_trace, one_carry)
+    results = jax.tree.map(lambda x: _empty(x, (runs,)), results)
+    run = jnp.arange(slots, dtype=jnp.int32)  # each slot's run (-1: none left for it)
+    index = jnp.zeros(slots, jnp.int32)  # the period each slot's run is at
+    live = jnp.ones(slots, bool)  # still driving (its trace still recording)
+    slot = jnp.arange(slots)
+
+    # Ended runs are refilled in a while loop, one slot per iteration, not under a cond: XLA
+    # copies the buffers a conditional's branches pass through (each slot's trace, for
+    # every slot and every refill: 120 MB per slot for 32 ten-lap learner runs)
+    def refill(inner):
+        """The first ended slot: reduce and store its run's result, start the next run."""
+        ended, (run, index, live, carry, noise, trace, results, upcoming) = inner
+        s = jnp.argmax(ended)
+        done = run[s]
+        take = lambda tree: jax.tree.map(lambda b: b[s], tree)  # noqa: E731
+        result = finish(terrains[done], take(trace), take(carry))
+        results = jax.tree.map(lambda b, x: b.at[done].set(x), results, result)
+        more = upcoming < runs  # else the slot stays idle: what it then drives is not kept
+        new_carry, new_noise = start(terrains[upcoming % runs], keys[upcoming % runs])
+        carry = jax.tree.map(lambda b, x: b.at[s].set(x), carry, new_carry)
+        trace = jax.tree.map(lambda b: b.at[s].set(jnp.zeros_like(b[s])), trace)
+        state = (
+            run.at[s].set(jnp.where(more, upcoming, -1)),
+            index.at[s].set(0),
+            live.at[s].set(more),
+            carry,
+            noise.at[s].set(new_noise),
+            trace,
+            results,
+            upcoming + more,
+        )
+        return ended.at[s].set(False), state
+
+    def busy(state):
+        return jnp.any(state[0] >= 0)
+
+    def advance(state):
+        run, index, live, carry, noise, trace, results, upcoming = state
+        terrain = terrains[jnp.maximum(run, 0)]
+        carry, record = jax.vmap(period)(terrain, carry, index, noise)
+        at = jnp.where(live, index, steps)  # an ended run's slot records nothing more
+        trace = jax.tree.map(lambda b, x: b.at[slot, at].set(x, mode="drop"), trace, record)
+        index = index + 1
+        live = live & record.active & (index < steps)
+        ended = (run >= 0) & ~live
+        state = (run, index, live, carry, noise, trace, results, upcoming)
+        return jax.lax.while_loop(lambda inner: jnp.any(inner[0]), refill, (ended, state))[1]
+
+    state = (run, index, live, carry, noise, trace, results, jnp.int32(slots))
+    return jax.lax.while_loop(busy, advance, state)[6]
+
+
 def compile_sweep(
     scenarios: Sequence,
     controllers: Sequence,
@@ -118,6 +226,7 @@ def compile_sweep(
     summary: Callable | None = final_result,
     chunk: int = 32,
     devices: Sequence | None = None,
+    schedule: str = "queue",
 ):
     """Compile the runs of every terrain (``scenarios[t]`` driven by ``controllers[t]``)
     with every seed; returns a function of no arguments that runs them all (blocking).
@@ -129,7 +238,11 @@ def compile_sweep(
     of the same seed start from the same draws. ``steps`` (default: :func:`default_steps`
     of the first scenario) is the trace length of every run; ``chunk`` runs are vmapped
     together on a device, and the runs are split over ``devices`` (default: every device
-    JAX shows).
+    JAX shows). ``schedule``: ``"queue"`` (default), the ``chunk`` runs side by side are
+    slots, and a slot whose run ends takes the device's next run at once; ``"chunks"``,
+    the device's runs in consecutive chunks of ``chunk``, each lasting as long as its
+    slowest run. The two give each run the same result to float rounding (XLA compiles the
+    period in other programs).
     """
     scenarios, controllers, seeds = list(scenarios), list(controllers), list(seeds)
     if len(controllers) != len(scenarios):
@@ -140,20 +253,29 @@ def compile_sweep(
         raise ValueError("sweep: no seeds")
     if chunk < 1:
         raise ValueError(f"sweep: chunk must be at least 1 (got {chunk})")
+    if schedule not in SCHEDULES:
+        raise ValueError(f"sweep: schedule {schedule!r} is not one of " + ", ".join(SCHEDULES))
     devices = list(jax.devices() if devices is None else devices)
     steps = default_steps(scenarios[0], laps) if steps is None else int(steps)
     scenario_shared, scenario_stacked = split_shared(scenarios)
     controller_shared, controller_stacked = split_shared(controllers)
     laps_arr = jnp.asarray(float(laps))
 
+    def pick(terrain):
+        return (
+            _pick(scenario_shared, scenario_stacked, terrain),
+            _pick(controller_shared, controller_stacked, terrain),
+        )
+
     def one(terrain, key_data):
-        scenario = _pick(scenario_shared, scenario_stacked, terrain)
-        controller = _pick(controller_shared, controller_stacked, terrain)
+        scenario, controller = pick(terrain)
         key = jax.random.wrap_key_data(key_data)
         result = simulate(scenario, controller, key, laps_arr, steps)
         return result if summary is None else summary(scenario, controller, result)
 
     def local(terrains, keys):
+        if schedule == "queue":
+            return _queue(terrains, keys, pick, laps_arr, steps, summary, chunk)
         return jax.lax.map(lambda x: one(*x), (terrains, keys), batch_size=chunk)
 
     T, S = len(scenarios), len(seeds)

@@ -25,6 +25,7 @@ are excluded from the metrics (later entries stay zero).
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -122,28 +123,27 @@ class _Carry(eqx.Module):
     period: Array  # the duration of the period that ends with it [s]
 
 
-def closed_loop(
-    scenario: Scenario,
-    controller,
-    key: Key,
-    laps: int | Array,
-    steps: int,
-    observe_slope=None,
-) -> tuple[Trace, object, sensing.EstimatorState]:
-    """Run the closed loop for ``steps`` control periods (static) from ``scenario.start``.
+class LoopParts(NamedTuple):
+    """One run's closed loop as two pure functions (:func:`loop_parts`): ``start(key) ->
+    (carry, noise_keys)``, the state before the first period and the run's ``steps`` noise
+    keys, and ``period(carry, index, noise_key) -> (carry, record)``, control period
+    ``index`` (a float) and its :class:`Trace` record. :func:`closed_loop` runs them in
+    blocks; :func:`~terralearn.experiment.batch.sweep`'s queue runs many runs' periods side
+    by side, each run in a slot of its own."""
 
-    ``laps`` may be traced. ``observe_slope`` [rad] is the slope controllers are told
-    (default: the true base slope). Returns the :class:`Trace`, the final controller
-    state and the final estimator state (after the last recorded step, at
-    ``max(trace.time)``; its initial state where ``scenario.known_state``). Jit and vmap
-    over ``key`` and over the scenario's leaves.
-    """
+    start: Callable
+    period: Callable
+
+
+def loop_parts(
+    scenario: Scenario, controller, laps: int | Array, steps: int, observe_slope=None
+) -> LoopParts:
+    """:func:`closed_loop`'s run (its arguments, ``key`` going to ``start``) as a
+    :class:`LoopParts`."""
     physics = scenario.physics
     track = scenario.track
     dt = jnp.asarray(scenario.dt, float)
     slope = scenario.terrain.slope if observe_slope is None else observe_slope
-    key_controller, key_noise = jax.random.split(key)
-    noise_keys = jax.random.split(key_noise, steps)
 
     def make_observation(estimate):
         return observe(
@@ -155,24 +155,28 @@ def closed_loop(
             scenario.vehicle.cg_to_rear,
         )
 
-    truth0 = jnp.asarray(scenario.start, float)
-    z0 = sensing.measure(noise_keys[0], scenario.noise, truth0)
-    est0 = sensing.init(scenario.estimator, z0)
-    carry0 = _Carry(
-        truth=truth0,
-        estimator=est0,
-        controller=controller.init(
-            key_controller, make_observation(truth0 if scenario.known_state else est0.mean)
-        ),
-        arc=nearest(track, truth0[:2]).arc,
-        travelled=jnp.zeros((), float),
-        clock=jnp.zeros((), float),
-        period=dt,
-    )
+    def start(key: Key):
+        key_controller, key_noise = jax.random.split(key)
+        noise_keys = jax.random.split(key_noise, steps)
+        truth0 = jnp.asarray(scenario.start, float)
+        z0 = sensing.measure(noise_keys[0], scenario.noise, truth0)
+        est0 = sensing.init(scenario.estimator, z0)
+        carry0 = _Carry(
+            truth=truth0,
+            estimator=est0,
+            controller=controller.init(
+                key_controller, make_observation(truth0 if scenario.known_state else est0.mean)
+            ),
+            arc=nearest(track, truth0[:2]).arc,
+            travelled=jnp.zeros((), float),
+            clock=jnp.zeros((), float),
+            period=dt,
+        )
+        return carry0, noise_keys
+
     jittered = scenario.jittered
 
-    def body(carry: _Carry, inputs):
-        index, noise_key = inputs
+    def period(carry: _Carry, index, noise_key):
         # with jittered periods the measurement is taken at the clock's time, and the
         # period that ended with it lasted ``carry.period``; the next one is drawn here
         time = carry.clock if jittered else index * dt
@@ -239,6 +243,28 @@ def closed_loop(
         )
         return new_carry, record
 
+    return LoopParts(start, period)
+
+
+def closed_loop(
+    scenario: Scenario,
+    controller,
+    key: Key,
+    laps: int | Array,
+    steps: int,
+    observe_slope=None,
+) -> tuple[Trace, object, sensing.EstimatorState]:
+    """Run the closed loop for ``steps`` control periods (static) from ``scenario.start``.
+
+    ``laps`` may be traced. ``observe_slope`` [rad] is the slope controllers are told
+    (default: the true base slope). Returns the :class:`Trace`, the final controller
+    state and the final estimator state (after the last recorded step, at
+    ``max(trace.time)``; its initial state where ``scenario.known_state``). Jit and vmap
+    over ``key`` and over the scenario's leaves.
+    """
+    parts = loop_parts(scenario, controller, laps, steps, observe_slope)
+    carry0, noise_keys = parts.start(key)
+
     # Record the first step at which the lap target is reached, then stop. Under vmap a
     # ``while_loop`` runs until every rover is done, and JAX's batching of one whose
     # condition differs between rovers selects between the new and the old value of its
@@ -249,8 +275,8 @@ def closed_loop(
     # trace, and in each block a while loop that carries that block's buffers only. Once
     # every rover is done, the remaining blocks run no period.
     # ``body`` is jitted so that the shape evaluation's trace is reused by the loop below.
-    body = jax.jit(body)
-    template = jax.eval_shape(body, carry0, (jnp.zeros(()), noise_keys[0]))[1]
+    body = jax.jit(parts.period)
+    template = jax.eval_shape(body, carry0, jnp.zeros(()), noise_keys[0])[1]
     blocks = -(-steps // BLOCK)
     block_buffers = jax.tree.map(lambda x: jnp.zeros((BLOCK,) + x.shape, x.dtype), template)
 
@@ -260,7 +286,7 @@ def closed_loop(
 
     def loop_body(loop):
         j, index, carry, buffers, _ = loop
-        carry, record = body(carry, (index.astype(float), noise_keys[index]))
+        carry, record = body(carry, index.astype(float), noise_keys[index])
         buffers = jax.tree.map(lambda b, r: b.at[j].set(r), buffers, record)
         return j + 1, index + 1, carry, buffers, ~record.active
 

@@ -61,7 +61,12 @@ def max_laps(scenario: Scenario, time_factor: float = 4.0) -> int:
 @eqx.filter_jit
 def simulate(scenario: Scenario, controller, key, laps, steps: int, t_c=0.0) -> RunResult:
     """Closed loop and Eq. 13 metrics; ``steps`` is static, everything else traced."""
-    trace, final, estimator = closed_loop(scenario, controller, key, laps, steps)
+    return run_result(scenario, *closed_loop(scenario, controller, key, laps, steps), t_c)
+
+
+def run_result(scenario: Scenario, trace: Trace, final, estimator, t_c=0.0) -> RunResult:
+    """A run's :class:`RunResult` from its trace and final controller and estimator
+    states (:func:`simulate`'s, and each run's of a sweep's queue)."""
     metrics = compute_metrics(trace, scenario.dt, scenario.track, t_c)
     return RunResult(
         trace=trace, metrics=metrics, controller_state=final, estimator_state=estimator

@@ -44,15 +44,49 @@ def test_a_sweep_run_is_the_single_run_of_its_terrain_and_seed(baseline_sweep):
 
 
 def test_chunks_and_the_remainder_do_not_change_the_runs(baseline_sweep):
-    controller, results, _ = baseline_sweep  # chunks of 2 over 6 runs
+    controller, results, _ = baseline_sweep  # a queue through 2 slots
     whole, _ = sweep(
-        [PAPER, ICY], [controller, controller], [3, 7, 11], 1, steps=STEPS, summary=None, chunk=4
+        [PAPER, ICY],
+        [controller, controller],
+        [3, 7, 11],
+        1,
+        steps=STEPS,
+        summary=None,
+        chunk=4,
+        schedule="chunks",
     )  # one chunk of 4 and a remainder of 2
     np.testing.assert_allclose(whole.trace.truth, results.trace.truth, atol=1e-3, rtol=0)
     # the default summary keeps the metrics and drops the trace
     reduced, _ = sweep([PAPER, ICY], [controller, controller], [3, 7, 11], 1, steps=STEPS)
     assert reduced.trace is None
     np.testing.assert_allclose(reduced.metrics.J_tot, results.metrics.J_tot, rtol=1e-4)
+
+
+def test_the_queue_refills_a_slot_whose_run_ended_with_the_next_run():
+    # runs of two lengths: at 0.3 m/s the lap takes 401 periods, at 0.2 m/s 601; through 3
+    # slots, 10 runs end in another order than they start, each slot driving several
+    controller = baseline_controller()
+    fast = ICY.replace(desired_speed=0.3)
+    seeds = [3, 7, 11, 12, 13]
+    options = dict(steps=650, summary=None, chunk=3)
+    queued, _ = sweep([PAPER, fast], [controller] * 2, seeds, 1, schedule="queue", **options)
+    chunked, _ = sweep([PAPER, fast], [controller] * 2, seeds, 1, schedule="chunks", **options)
+    lengths = queued.metrics.sim_time_s / PAPER.dt
+    np.testing.assert_allclose(lengths, [[601] * 5, [401] * 5], atol=0.01)
+    np.testing.assert_array_equal(queued.trace.active, chunked.trace.active)
+    np.testing.assert_allclose(queued.trace.truth, chunked.trace.truth, atol=1e-3, rtol=0)
+    np.testing.assert_allclose(queued.metrics.J_tot, chunked.metrics.J_tot, rtol=1e-4)
+    # a slot records its run's last period (the lap reached) and nothing after it: the
+    # trace beyond is zero, as a single run's, though the slot drove another run meanwhile
+    for t in range(2):
+        for j in range(5):
+            n = int(queued.trace.active[t, j].sum())
+            assert not queued.trace.active[t, j, n] and queued.trace.truth[t, j, n, 2] != 0.0
+            assert not np.any(queued.trace.truth[t, j, n + 1 :])
+    # the final states are each run's own (after its last recorded period)
+    np.testing.assert_allclose(
+        queued.estimator_state.mean, chunked.estimator_state.mean, atol=1e-3, rtol=0
+    )
 
 
 def test_only_the_leaves_that_differ_between_terrains_are_stacked():
@@ -106,6 +140,8 @@ def test_terrains_that_do_not_fit_together_are_refused():
         sweep([PAPER, ICY], [controller], [0], 1, steps=5)
     with pytest.raises(ValueError, match="chunk"):
         sweep([PAPER], [controller], [0], 1, steps=5, chunk=0)
+    with pytest.raises(ValueError, match="schedule 'fifo'"):
+        sweep([PAPER], [controller], [0], 1, steps=5, schedule="fifo")
     from terralearn.experiment.batch import campaign
 
     terrain = {"slope_deg": 30.0, "mu_s": 5.0, "mu_w": 1.0}
