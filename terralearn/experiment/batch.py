@@ -170,21 +170,29 @@ def _queue(terrains, keys, pick, laps, steps: int, summary, slots: int):
     live = jnp.ones(slots, bool)  # still driving (its trace still recording)
     slot = jnp.arange(slots)
 
-    # Ended runs are refilled in a while loop, one slot per iteration, not under a cond: XLA
-    # copies the buffers a conditional's branches pass through (each slot's trace, for
-    # every slot and every refill: 120 MB per slot for 32 ten-lap learner runs)
+    # Ended runs are refilled in a while loop, one slot per iteration, not under a cond, and
+    # the loop only reads the traces: XLA copies the buffers that a conditional's branches
+    # pass through, or that a loop both reads and writes (every slot's trace, per refill:
+    # some 120 MB for 32 slots of ten-lap learner runs). So a slot's trace is not cleared for
+    # its next run; a run's result masks what lies beyond its own periods.
     def refill(inner):
         """The first ended slot: reduce and store its run's result, start the next run."""
         ended, (run, index, live, carry, noise, trace, results, upcoming) = inner
         s = jnp.argmax(ended)
         done = run[s]
-        take = lambda tree: jax.tree.map(lambda b: b[s], tree)  # noqa: E731
-        result = finish(terrains[done], take(trace), take(carry))
+        own = jnp.arange(steps) < index[s]  # the periods of this run (after: an earlier run's)
+
+        def periods(b):
+            kept = own.reshape((steps,) + (1,) * (b.ndim - 2))
+            return jnp.where(kept, b[s], jnp.zeros((), b.dtype))
+
+        result = finish(
+            terrains[done], jax.tree.map(periods, trace), jax.tree.map(lambda b: b[s], carry)
+        )
         results = jax.tree.map(lambda b, x: b.at[done].set(x), results, result)
         more = upcoming < runs  # else the slot stays idle: what it then drives is not kept
         new_carry, new_noise = start(terrains[upcoming % runs], keys[upcoming % runs])
         carry = jax.tree.map(lambda b, x: b.at[s].set(x), carry, new_carry)
-        trace = jax.tree.map(lambda b: b.at[s].set(jnp.zeros_like(b[s])), trace)
         state = (
             run.at[s].set(jnp.where(more, upcoming, -1)),
             index.at[s].set(0),
