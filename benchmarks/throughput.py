@@ -160,7 +160,8 @@ def _compiled(mode, name, scenario, learner, batch, steps, devices):
     platform = devices[0].platform
     n = len(devices)
     chunk = chunk_for(platform, batch, n)
-    chunks = f"over {n} {platform} device(s), a queue through {chunk} slots each"
+    slots = f"{chunk} slot" + ("s" if chunk > 1 else "")
+    chunks = f"over {n} {platform} device(s), a queue through {slots} each"
     if mode == "sweep":
         go = compile_sweep(
             [scenario], [learner], range(batch), 100, steps=steps, chunk=chunk, devices=devices
