@@ -12,8 +12,8 @@
 * **Within a device, a queue through ``chunk`` slots** (the default ``schedule="queue"``):
   ``chunk`` runs drive side by side (a vmap of their control periods), and a slot whose
   run has reached its laps (or its step budget) takes the device's next run at once, so a
-  slot never waits for a slower run (the paper configuration's ten-lap runs last 2,900 to
-  4,200 periods). On the CPU a vmap of a few hundred runs was measured faster per run than
+  slot never waits for a slower run (the paper configuration's ten-lap runs: 3,300 periods
+  on average, the longest of 512 4,174). On the CPU a vmap of a few hundred runs was measured faster per run than
   one of thousands, likely the stepper's kernels outgrowing the cache (``docs/learner.md``
   section 12; 1.0-1.3x against one vmap of 1,024 runs). ``schedule="chunks"`` runs the
   device's runs in consecutive chunks of ``chunk`` instead (``jax.lax.map`` with
@@ -173,7 +173,7 @@ def _queue(terrains, keys, pick, laps, steps: int, summary, slots: int):
     # Ended runs are refilled in a while loop, one slot per iteration, not under a cond, and
     # the loop only reads the traces: XLA copies the buffers that a conditional's branches
     # pass through, or that a loop both reads and writes (every slot's trace, per refill:
-    # some 120 MB for 32 slots of ten-lap learner runs). So a slot's trace is not cleared for
+    # 80 MiB for 32 slots of ten-lap learner runs). So a slot's trace is not cleared for
     # its next run; a run's result masks what lies beyond its own periods.
     def refill(inner):
         """The first ended slot: reduce and store its run's result, start the next run."""
