@@ -13,11 +13,12 @@
   ``chunk`` runs drive side by side (a vmap of their control periods), and a slot whose
   run has reached its laps (or its step budget) takes the device's next run at once, so a
   slot never waits for a slower run (the paper configuration's ten-lap runs: 3,300 periods
-  on average, the longest of 512 4,174). On the CPU a vmap of a few hundred runs was measured faster per run than
-  one of thousands, likely the stepper's kernels outgrowing the cache (``docs/learner.md``
-  section 12; 1.0-1.3x against one vmap of 1,024 runs). ``schedule="chunks"`` runs the
-  device's runs in consecutive chunks of ``chunk`` instead (``jax.lax.map`` with
-  ``batch_size``), each chunk lasting as long as its slowest run, as until stop 51.
+  on average, the longest of 512 4,174). On the CPU a vmap of a few hundred runs was
+  measured faster per run than one of thousands, likely the stepper's kernels outgrowing
+  the cache (``docs/learner.md`` section 12; 1.0-1.3x against one vmap of 1,024 runs).
+  ``schedule="chunks"`` runs the device's runs in consecutive chunks of ``chunk`` instead
+  (``jax.lax.map`` with ``batch_size``), each chunk lasting as long as its slowest run, as
+  until stop 51.
 
 A run's result is reduced on the device by ``summary`` as its run ends (by default the
 metrics and the final controller state, not the per-step trace), so a campaign of thousands
