@@ -53,7 +53,7 @@ def main(argv=None):
     config = LearnerConfig.paper() if args.config == "paper" else LearnerConfig()
     scenarios = [scenario_for(TERRAINS[n]) for n in names]
     learners = [Learner.for_scenario(s, config) for s in scenarios]
-    # terrain t gets seeds t, t + T, ...: the rovers spread over the terrains in run order
+    # every terrain drives the same seeds 0, 1, ...: the rovers split evenly over the terrains
     seeds = range(-(-args.rovers // len(names)))
     programs, compile_s = {}, {}
     for schedule in ("queue", "chunks"):
@@ -71,10 +71,10 @@ def main(argv=None):
             start = time.perf_counter()
             out = programs[schedule]()
             wall = time.perf_counter() - start
-            runs = np.asarray(out["metrics_full"].sim_time_s).size
-            rates[schedule].append(runs / wall)
             # the runs' lengths in run order (compile_sweep's: terrain-major)
             lengths = np.asarray(out["metrics_full"].sim_time_s).ravel() / float(scenarios[0].dt)
+            runs = lengths.size
+            rates[schedule].append(runs / wall)
             driven[schedule].append(chunk_efficiency(lengths, cores, CHUNK, schedule))
             periods[schedule] = lengths
             print(f"turn {turn}: {schedule} {wall:.1f} s, {runs / wall:.2f} runs/s", flush=True)
