@@ -24,7 +24,7 @@ import math
 import numpy as np
 from scipy.stats import t as t_dist
 
-from terralearn.learn import LearnerConfig
+from terralearn.learn import Learner, LearnerConfig
 from terralearn.scenario import Scenario
 
 
@@ -155,8 +155,10 @@ class NumpyLearner:
         c = config or LearnerConfig.paper()
         self.c = c
         self.rng = np.random.default_rng(seed)
-        self.model = Model(scenario, scenario.stepper.substeps, scenario.stepper.sweeps)
-        self.control_model = Model(scenario, c.control_substeps)
+        # the learner's model numerics (its substeps and sweeps, LearnerConfig.model_sweeps)
+        numerics = Learner.for_scenario(scenario, c).context.stepper
+        self.model = Model(scenario, numerics.substeps, numerics.sweeps)
+        self.control_model = Model(scenario, c.control_substeps, numerics.sweeps)
         self.track = Track(scenario)
         self.v_d = float(scenario.desired_speed)
         self.l_d = float(scenario.look_ahead)

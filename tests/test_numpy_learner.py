@@ -23,7 +23,8 @@ def test_numpy_model_prediction_matches_terralearn():
     state[:, 4] = rng.uniform(-3, 3, n)
     state[:, 5] = rng.normal(0, 0.3, n)
     action = np.stack([rng.uniform(-0.5, 0.5, n), rng.uniform(0, 5, n)], axis=1)
-    ours = Model(scenario, scenario.stepper.substeps).predict(theta, state, action)
+    numerics = learner.context.stepper  # the learner's model: the truth's substeps, 2 sweeps
+    ours = Model(scenario, numerics.substeps, numerics.sweeps).predict(theta, state, action)
     predict = jax.vmap(learner.model.predict, (0, 0, 0, None))
     theirs = predict(jnp.asarray(theta), jnp.asarray(state), jnp.asarray(action), learner.context)
     np.testing.assert_allclose(ours, np.asarray(theirs), atol=2e-5)  # float64 vs float32

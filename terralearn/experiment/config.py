@@ -119,6 +119,8 @@ _CHOICES = {
     "learner.fallback_rule": ("threshold", "compare"),
     "learner.evidence_center": ("auto", "best", "located"),
 }
+#: keys that take "auto" or an integer >= 0
+_AUTO_OR_COUNT = {"learner.model_sweeps"}
 _SIGNED = {
     "run.train_seed",
     "network.burn_in",
@@ -126,7 +128,6 @@ _SIGNED = {
     "learner.challengers",
     "learner.line_challengers",
     "learner.model_substeps",
-    "learner.model_sweeps",
 }
 
 
@@ -172,6 +173,12 @@ def _check_number(key: str, value, like):
 
 def _convert(key: str, value, like):
     """``value`` from TOML, checked against the current value ``like``."""
+    if key in _AUTO_OR_COUNT:
+        if value == "auto":
+            return value
+        if type(value) is not int or value < 0:
+            raise ConfigError(f'{key}: must be "auto" or an integer >= 0, got {value!r}')
+        return value
     if key in _CHOICES:
         if value not in _CHOICES[key]:
             raise ConfigError(f"{key}: must be one of {', '.join(_CHOICES[key])}, got {value!r}")

@@ -217,10 +217,19 @@ class LearnerConfig(eqx.Module):
         tracking error over ``n`` periods needs far less resolution than the friction
         identification); its other settings (sweeps, pose update) are the model's.
     model_substeps, model_sweeps : substeps per control period and Gauss-Seidel sweeps of
-        the learner's model where > 0; 0 (the default): the truth's (the scenario's stepper,
-        or the ``model_stepper`` given to :meth:`Learner.for_scenario`). A rover's learner runs
-        its own numerics; in the simulator, a truth integrated more finely than the model is
-        what a rover's continuous motion is to it (``docs/learner.md`` section 4).
+        the learner's model where > 0; 0: the truth's (the scenario's stepper, or the
+        ``model_stepper`` given to :meth:`Learner.for_scenario`). ``model_sweeps="auto"``
+        (the default): :data:`AUTO_MODEL_SWEEPS` (2, or the truth's where fewer) for a model
+        whose coefficients act on separate contacts (no ``contact_groups``, as
+        :class:`~terralearn.learn.FrictionModel`); the truth's for one whose coefficients
+        share contacts (:class:`~terralearn.learn.ViscousCoulombModel`). Measured
+        (``docs/learner.md`` section 12, twenty-ninth round): against a truth integrated 16
+        times finer, least squares puts ``mu_w`` as near the truth with 2 sweeps as with 4,
+        and the learner runs in 0.8-0.9x the time; the separated model's viscous and Coulomb
+        parts trade the sweeps' error between them (its one-lap 95% intervals held the truth
+        115 times of 128 with 2 sweeps, 125 with 4). A rover's learner runs its own numerics;
+        in the simulator, a truth integrated more finely than the model is what a rover's
+        continuous motion is to it (``docs/learner.md`` section 4).
     control_starts : the control fitness averages over this many recent start states
         (1: the paper's and the default, from the current state only).
     gain_smoothing_time : time constant [s] of a first-order filter between the control
@@ -253,7 +262,7 @@ class LearnerConfig(eqx.Module):
     generations_per_step: int = eqx.field(static=True, default=1)
     control_substeps: int = eqx.field(static=True, default=20)
     model_substeps: int = eqx.field(static=True, default=0)
-    model_sweeps: int = eqx.field(static=True, default=0)
+    model_sweeps: int | str = eqx.field(static=True, default="auto")
     control_starts: int = eqx.field(static=True, default=1)
     state_weights: Float[Array, "6"] = eqx.field(
         default_factory=lambda: jnp.array([1e3, 1e3, 0.0, 0.0, 180.0 / math.pi, 0.0])
@@ -601,11 +610,21 @@ def _period_or(period, dt):
     return jnp.where(jnp.isfinite(period) & (period > 0), period, dt)
 
 
-def _model_numerics(stepper: MoreauStepper, config: LearnerConfig) -> MoreauStepper:
-    """``stepper`` with the config's ``model_substeps`` / ``model_sweeps`` where > 0."""
+#: the learner model's Gauss-Seidel sweeps under ``LearnerConfig.model_sweeps="auto"`` for a
+#: model whose coefficients act on separate contacts
+AUTO_MODEL_SWEEPS = 2
+
+
+def _model_numerics(stepper: MoreauStepper, config: LearnerConfig, model) -> MoreauStepper:
+    """``stepper`` with the config's ``model_substeps`` / ``model_sweeps`` where > 0, and
+    ``"auto"`` sweeps resolved for ``model`` (``LearnerConfig``)."""
+    sweeps = config.model_sweeps
+    if sweeps == "auto":
+        shared = bool(getattr(model, "contact_groups", ()))
+        sweeps = 0 if shared else min(AUTO_MODEL_SWEEPS, stepper.sweeps)
     changes = {
         name: value
-        for name, value in (("substeps", config.model_substeps), ("sweeps", config.model_sweeps))
+        for name, value in (("substeps", config.model_substeps), ("sweeps", sweeps))
         if value > 0
     }
     return dataclasses.replace(stepper, **changes) if changes else stepper
@@ -670,9 +689,17 @@ class Learner(eqx.Module):
             raise ValueError(f"probe_after: {config.probe_after}; must be >= 0 (0: off)")
         if not float(config.probe_time) > 0.0:
             raise ValueError(f"probe_time: {config.probe_time}; must be > 0")
-        for name in ("model_substeps", "model_sweeps"):
-            if getattr(config, name) < 0:
-                raise ValueError(f"{name}: {getattr(config, name)}; must be >= 0 (0: the truth's)")
+        if config.model_sweeps != "auto" and not (
+            type(config.model_sweeps) is int and config.model_sweeps >= 0
+        ):
+            raise ValueError(
+                f"model_sweeps: {config.model_sweeps!r}; must be 'auto' or an integer >= 0"
+                " (0: the truth's)"
+            )
+        if config.model_substeps < 0:
+            raise ValueError(
+                f"model_substeps: {config.model_substeps}; must be >= 0 (0: the truth's)"
+            )
         if config.change_steps < 1:
             raise ValueError(f"change_steps: {config.change_steps}; must be at least 1")
         if not 0.0 <= float(config.interval_floor) < float(config.identifiable_rel_width):
@@ -704,7 +731,7 @@ class Learner(eqx.Module):
             gravity=scenario.gravity,
             slope=scenario.terrain.slope,
             dt=scenario.dt,
-            stepper=_model_numerics(model_stepper or scenario.stepper, config),
+            stepper=_model_numerics(model_stepper or scenario.stepper, config, model),
         )
         # the control rollouts: the model's numerics at fewer substeps
         control_stepper = dataclasses.replace(context.stepper, substeps=config.control_substeps)

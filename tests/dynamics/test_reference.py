@@ -81,17 +81,23 @@ def test_one_period_predictions_of_the_continuous_motion_hold_no_mu_w_bias(refer
     # predictions (mu_s known) is what a learner's model fitted to continuous motion finds.
     # The Euler update places the pose h/2 times each period's velocity change further, in
     # proportion to the period's net force, and mu_w takes it up (-1.6% here); the trapezoid
-    # does not (docs/model.md section 3).
+    # does not (docs/model.md section 3), with the truth's 4 Gauss-Seidel sweeps or the
+    # learner's default 2 for this model (LearnerConfig.model_sweeps = "auto").
     from scipy.optimize import minimize_scalar
 
     from terralearn.dynamics import Physics, Terrain
+    from terralearn.learn import Learner
 
     scenario, _, expected = reference
     starts = jnp.asarray(expected[:-1], jnp.float32)
     actions = jnp.asarray(_manoeuvre(), jnp.float32)
+    steppers = {
+        "trapezoid": MoreauStepper(),
+        "learner": Learner.for_scenario(scenario).context.stepper,
+        "euler": MoreauStepper(pose_update="euler"),
+    }
     found = {}
-    for pose_update in ("trapezoid", "euler"):
-        stepper = MoreauStepper(pose_update=pose_update)
+    for name, stepper in steppers.items():
 
         @jax.jit
         def positions(mu_w, stepper=stepper):
@@ -104,6 +110,7 @@ def test_one_period_predictions_of_the_continuous_motion_hold_no_mu_w_bias(refer
             return float(np.sum((np.asarray(positions(mu_w)) - expected[1:, :2]) ** 2))
 
         best = minimize_scalar(loss, bounds=(0.8, 1.2), method="bounded", options={"xatol": 1e-5})
-        found[pose_update] = best.x / float(scenario.terrain.mu_w) - 1.0
-    assert abs(found["trapezoid"]) < 0.005, found
+        found[name] = best.x / float(scenario.terrain.mu_w) - 1.0
+    assert steppers["learner"].sweeps == 2
+    assert abs(found["trapezoid"]) < 0.005 and abs(found["learner"]) < 0.005, found
     assert found["euler"] < -0.01, found

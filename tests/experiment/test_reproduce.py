@@ -159,6 +159,9 @@ CONFIG_ERRORS = [
     ('[scenario.stepper]\npose_update = "rk4"\n', "scenario.stepper.pose_update"),
     ("[scenario.stepper]\nsubsteps = 0\n", "scenario.stepper.substeps"),
     ("[learner]\nmodel_substeps = -1\n", "learner.model_substeps"),
+    ("[learner]\nmodel_sweeps = -1\n", "learner.model_sweeps"),
+    ('[learner]\nmodel_sweeps = "fast"\n', "learner.model_sweeps"),
+    ("[learner]\nmodel_sweeps = 2.5\n", "learner.model_sweeps"),
     ("[network]\nepisodes = 0\n", "network.episodes"),
     ("[tables]\nx = 1\n", "tables"),
     # more laps than a run's int32 step count holds (2,216,596 of the paper's track)
@@ -215,6 +218,7 @@ def test_config_parse_applies_every_table():
             "baseline": {"speed_gain": 5.0},
             "learner": {
                 "model_substeps": 100,
+                "model_sweeps": 8,
                 "window": 6,
                 "challengers": 0,
                 "range_test": False,
@@ -227,6 +231,7 @@ def test_config_parse_applies_every_table():
     assert config.scenario.stepper.pose_update == "euler"
     assert config.scenario.known_state is True and config.to_dict()["scenario"]["known_state"]
     assert config.scenario.stepper.substeps == 400 and config.learner.model_substeps == 100
+    assert config.learner.model_sweeps == 8 and config.to_dict()["learner"]["model_sweeps"] == 8
     assert config.to_dict()["scenario"]["stepper"]["pose_update"] == "euler"
     assert abs(float(config.scenario.terrain.slope) - 0.349066) < 1e-5
     assert float(config.scenario.vehicle.mass) == 2.0 and config.learner.window == 6

@@ -19,7 +19,8 @@ from terralearn.learn import Learner, LearnerConfig
 def test_mu_w_and_its_interval_hold_against_a_truth_four_times_finer():
     # the slick terrain of benchmarks/learner_eval.py (15 deg, mu_s = 2, mu_w = 0.4), one lap
     # of three seeds with the truth at 400 substeps and 8 sweeps and the learner's model at its
-    # default 100 x 4: mu_w ends within 0.15% of the truth on these seeds (at 84-85 s), inside
+    # default 100 x 2 (100 x 4 before stop 52): mu_w ends within 0.15% of the truth on these
+    # seeds (at 84-85 s), inside
     # intervals of +-0.6-1.1%; with the Euler pose update of stop 41 in the model it ended
     # 2.5-2.9% low with intervals of +-0.8-1.1% that missed the truth on all three, each
     # reported identifiable (docs/learner.md section 4)
@@ -31,7 +32,8 @@ def test_mu_w_and_its_interval_hold_against_a_truth_four_times_finer():
         stepper=MoreauStepper(substeps=400, sweeps=8),
     )
     learner = Learner.for_scenario(scenario, LearnerConfig(), model_stepper=MoreauStepper())
-    assert learner.context.stepper == MoreauStepper()  # the model keeps its own numerics
+    # the model keeps its own numerics: 100 substeps, the default's 2 sweeps
+    assert learner.context.stepper == MoreauStepper(sweeps=2)
     steps = default_steps(scenario, 1)
     laps = jnp.asarray(1.0)
     run = jax.jit(jax.vmap(lambda k: simulate(scenario, learner, k, laps, steps)))

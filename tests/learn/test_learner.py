@@ -925,14 +925,27 @@ def test_a_rover_that_tells_its_jittered_periods_learns_as_on_fixed_ones(icy_run
     assert value == pytest.approx(0.6, rel=0.01)
 
 
-def test_the_model_numerics_are_the_truths_unless_given_and_the_rollouts_share_them():
+def test_the_model_numerics_are_the_truths_but_auto_sweeps_unless_given_and_rollouts_share_them():
     from terralearn.dynamics import MoreauStepper
+    from terralearn.learn import ViscousCoulombModel
 
     euler = Scenario.paper().replace(stepper=MoreauStepper(sweeps=6, pose_update="euler"))
     learner = Learner.for_scenario(euler, LearnerConfig(control_substeps=10))
-    assert learner.context.stepper == euler.stepper
-    assert learner.control_context.stepper == MoreauStepper(10, 6, "euler")
-    given = Learner.for_scenario(euler, model_stepper=MoreauStepper())
+    # the truth's substeps and pose update; "auto" sweeps: 2 for the tied friction model
+    assert learner.context.stepper == MoreauStepper(100, 2, "euler")
+    assert learner.control_context.stepper == MoreauStepper(10, 2, "euler")
+    # ... the truth's for a model whose coefficients share contacts, never more than the truth's
+    separated = Learner.for_scenario(euler, model=ViscousCoulombModel()).context.stepper
+    assert separated == euler.stepper
+    one = Scenario.paper().replace(stepper=MoreauStepper(sweeps=1))
+    assert Learner.for_scenario(one).context.stepper == MoreauStepper(sweeps=1)
+    for bad in (-1, "fast", 2.0, True):
+        with pytest.raises(ValueError, match="model_sweeps"):
+            Learner.for_scenario(euler, LearnerConfig(model_sweeps=bad))
+    own = Learner.for_scenario(euler, LearnerConfig(model_sweeps=0)).context.stepper
+    assert own == euler.stepper  # 0: the truth's
+    truths = LearnerConfig(model_sweeps=0)
+    given = Learner.for_scenario(euler, truths, model_stepper=MoreauStepper())
     assert given.context.stepper.pose_update == "trapezoid"
     assert given.control_context.stepper == MoreauStepper(LearnerConfig().control_substeps)
     # from the configuration (what a TOML file can set): a truth finer than the model
@@ -940,6 +953,6 @@ def test_the_model_numerics_are_the_truths_unless_given_and_the_rollouts_share_t
     config = LearnerConfig(model_substeps=100, model_sweeps=4)
     assert Learner.for_scenario(finer, config).context.stepper == MoreauStepper()
     half = Learner.for_scenario(finer, LearnerConfig(model_substeps=400)).context.stepper
-    assert half == MoreauStepper(substeps=400, sweeps=16)
-    with pytest.raises(ValueError, match="model_sweeps"):
-        Learner.for_scenario(finer, LearnerConfig(model_sweeps=-1))
+    assert half == MoreauStepper(substeps=400, sweeps=2)
+    with pytest.raises(ValueError, match="model_substeps"):
+        Learner.for_scenario(finer, LearnerConfig(model_substeps=-1))
