@@ -225,7 +225,8 @@ class LearnerConfig(eqx.Module):
         share contacts (:class:`~terralearn.learn.ViscousCoulombModel`). Measured
         (``docs/learner.md`` section 12, twenty-ninth round): against a truth integrated 16
         times finer, least squares puts ``mu_w`` as near the truth with 2 sweeps as with 4,
-        and the learner runs in 0.8-0.9x the time; the separated model's viscous and Coulomb
+        and a batch of learners runs in 0.87-0.89x the time per rover-period (1.2x the rate
+        of a sweep of complete runs); the separated model's viscous and Coulomb
         parts trade the sweeps' error between them (its one-lap 95% intervals held the truth
         115 times of 128 with 2 sweeps, 125 with 4). A rover's learner runs its own numerics;
         in the simulator, a truth integrated more finely than the model is what a rover's

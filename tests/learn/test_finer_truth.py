@@ -20,8 +20,8 @@ def test_mu_w_and_its_interval_hold_against_a_truth_four_times_finer():
     # the slick terrain of benchmarks/learner_eval.py (15 deg, mu_s = 2, mu_w = 0.4), one lap
     # of three seeds with the truth at 400 substeps and 8 sweeps and the learner's model at its
     # default 100 x 2 (100 x 4 before stop 52): mu_w ends within 0.15% of the truth on these
-    # seeds (at 84-85 s), inside
-    # intervals of +-0.6-1.1%; with the Euler pose update of stop 41 in the model it ended
+    # seeds (at 84-85 s; 0.12-0.14% low), inside intervals of +-0.8-1.2% (+-0.6-1.1% with 4
+    # sweeps); with the Euler pose update of stop 41 in the model it ended
     # 2.5-2.9% low with intervals of +-0.8-1.1% that missed the truth on all three, each
     # reported identifiable (docs/learner.md section 4)
     truth_mu_w = 0.4
